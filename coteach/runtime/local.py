@@ -1,0 +1,149 @@
+"""The in-process runtime: N peers in one process running co-teaching (Algorithm 1) step by step.
+
+It is the reference the distributed runtime must equal step for step (same :class:`StepSource`, same
+:func:`route`, same task peers, same arrays) and the throughput baseline it must beat.
+
+One step::
+
+    plan   = plan_step(schedule, step)            # R(T), lambda2, lr
+    inputs = source.inputs(step)                  # identical batch + theta for every peer
+    maps_i = peer_i.teach(batch, theta, plan)     # forward; the maps peer i offers
+    taught = route(topology, maps)                # the maps each peer learns from
+    loss_i = peer_i.learn(taught_i, plan)         # loss, backward, optimiser step
+"""
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import torch
+
+from coteach.runtime.checkpoint import Manifest, PeerFile, commit_manifest, read_latest, save_state, step_dir
+from coteach.runtime.metrics import MetricsLog, step_record
+from coteach.runtime.run_config import RunConfig, peer_seed
+from coteach.runtime.sampler import StepSource
+from coteach.runtime.schedule import StepPlan, plan_step
+from coteach.runtime.task import Task, TaskPeer
+from coteach.runtime.topology import route
+
+
+@dataclass
+class RunResult:
+    """How a run ended."""
+
+    steps_done: int
+    final: list[dict] = field(default_factory=list)  # last record per peer
+    checkpoint: Path | None = None
+    interrupted: bool = False
+    wall_s: float = 0.0
+
+
+class RunObserver:
+    """Hooks for consoles and loggers; the default does nothing."""
+
+    def on_start(self, first_step: int, last_step: int) -> None: ...
+    def on_step(self, plan: StepPlan, records: Sequence[dict]) -> None: ...
+    def on_event(self, text: str) -> None: ...
+
+
+def write_checkpoint(run_dir: Path, step: int, run_id: str, task: str, config_hash: str,
+                     topology: str, states: Sequence[dict]) -> Path:
+    """Write every peer's state, then commit the manifest for ``step``."""
+    folder = step_dir(run_dir, step)
+    files = []
+    for rank, state in enumerate(states):
+        name = f"peer{rank}.pt"
+        files.append(PeerFile(rank, name, save_state(folder / name, state)))
+    return commit_manifest(run_dir, Manifest(run_id, step, task, config_hash, topology, files))
+
+
+class LocalRuntime:
+    """Runs all peers of a co-teaching run inside this process."""
+
+    def __init__(self, task: Task, run: RunConfig, run_dir: str | Path, *, run_id: str,
+                 config_hash: str, observer: RunObserver | None = None,
+                 peer_factory: Callable[[int], TaskPeer] | None = None):
+        self.task = task
+        self.run = run
+        self.run_dir = Path(run_dir)
+        self.run_id = run_id
+        self.config_hash = config_hash
+        self.observer = observer or RunObserver()
+        rt = run.runtime
+        make = peer_factory or (lambda r: task.make_peer(r, peer_seed(run.seed, r), rt.device))
+        self.peers: list[TaskPeer] = [make(r) for r in range(rt.peers)]
+        self.source = StepSource(task, run.seed, run.batch_size, run.schedule.epoch_size)
+        self._stop_requested = False
+
+    def request_stop(self) -> None:
+        """Finish the current step, checkpoint, and return (what Ctrl-C does)."""
+        self._stop_requested = True
+
+    def checkpoint(self, step: int) -> Path:
+        path = write_checkpoint(self.run_dir, step, self.run_id, self.task.name, self.config_hash,
+                                self.run.runtime.topology, [p.state_dict() for p in self.peers])
+        self.observer.on_event(f"checkpoint at step {step}: {path.parent}")
+        return path
+
+    def restore(self) -> int:
+        """Load the latest committed checkpoint of the run folder; returns the step to continue at."""
+        manifest = read_latest(self.run_dir)
+        for rank, peer in enumerate(self.peers):
+            peer.load_state_dict(manifest.load_peer(self.run_dir, rank))
+        self.observer.on_event(f"resumed from step {manifest.step}")
+        return manifest.step
+
+    def train(self, steps: int | None = None, resume: bool = False) -> RunResult:
+        """Train until ``steps`` more steps are done (default: to the end of the schedule)."""
+        torch.set_num_threads(self.run.runtime.threads)
+        start = self.restore() if resume else 0
+        total = self.run.schedule.total_steps
+        end = total if steps is None else min(total, start + steps)
+        log = MetricsLog(self.run_dir, resume_step=start if resume else None)
+        self.observer.on_start(start, end)
+        every = self.run.runtime.checkpoint_every
+        topology = self.run.runtime.topology
+        result = RunResult(steps_done=start)
+        t_run = time.perf_counter()
+        previous = None
+        if threading.current_thread() is threading.main_thread():
+            previous = signal.signal(signal.SIGINT, lambda *_: self.request_stop())
+        try:
+            for step in range(start, end):
+                if self._stop_requested:
+                    result.interrupted = True
+                    self.observer.on_event(f"interrupted: checkpointing step {step}")
+                    break
+                plan = plan_step(self.run.schedule, step)
+                inputs = self.source.inputs(step)
+                t0 = [0.0] * len(self.peers)
+                times = [0.0] * len(self.peers)
+                maps = []
+                for rank, peer in enumerate(self.peers):
+                    t0[rank] = time.perf_counter()
+                    maps.append(peer.teach(inputs.batch, inputs.theta, plan))
+                    times[rank] += time.perf_counter() - t0[rank]
+                taught = route(topology, maps)
+                records = []
+                for rank, peer in enumerate(self.peers):
+                    t = time.perf_counter()
+                    scalars = peer.learn(taught[rank], plan)
+                    times[rank] += time.perf_counter() - t
+                    records.append(step_record(plan, rank, scalars, times[rank]))
+                log.write(records)
+                result.final = records
+                result.steps_done = step + 1
+                self.observer.on_step(plan, records)
+                if every and (step + 1) % every == 0 and step + 1 < end:
+                    result.checkpoint = self.checkpoint(step + 1)
+            result.checkpoint = self.checkpoint(result.steps_done)
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
+            log.close()
+            result.wall_s = time.perf_counter() - t_run
+        return result

@@ -1,0 +1,64 @@
+"""The runtime's own configuration sections (task-agnostic): seed, batch, schedule, runtime.
+
+A config file holds these top-level keys plus the sections of the task named by ``task``
+(for optical flow: ``model``, ``loss``, ``data``, ``augment``, ``optim``); see coteach/config.py.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, Optional
+
+from coteach.runtime.config import ConfigError, field_with
+from coteach.runtime.schedule import ScheduleConfig
+from coteach.runtime.topology import check_topology
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """How the peers run: in one process (``local``) or one process each (``distributed``)."""
+
+    kind: Literal["local", "distributed"] = "distributed"
+    peers: int = field_with(2, bounds=(1, 64))
+    topology: Literal["pair", "ring", "mean", "self"] = "pair"
+    threads: int = field_with(1, bounds=(1, 256), help="torch threads per network (local: in total)")
+    device: Literal["cpu", "cuda"] = "cpu"
+    pin_cores: bool = True
+    checkpoint_every: int = field_with(0, bounds=(0, None), help="steps between checkpoints; 0 = end only")
+    max_restarts: int = field_with(0, bounds=(0, 100))
+    transport: Literal["ipc", "tcp"] = "ipc"
+    bind: Optional[str] = None
+    telemetry_bind: Optional[str] = None
+    heartbeat_ivl_s: float = field_with(1.0, bounds=(0.05, 60.0))
+    heartbeat_timeout_s: float = field_with(5.0, bounds=(0.1, 600.0))
+    step_deadline_factor: float = field_with(10.0, bounds=(1.0, None), help="k x rolling median step time")
+    step_deadline_floor_s: float = field_with(30.0, bounds=(0.1, None))
+    join_timeout_s: float = field_with(120.0, bounds=(1.0, None))
+    max_bad_messages: int = field_with(100, bounds=(1, None))
+    curve: bool = False
+    keys_dir: Optional[str] = None
+    faults: tuple[str, ...] = field(default=(), metadata={"help": "fault injection, e.g. kill:1:5"})
+
+    def validate(self) -> None:
+        check_topology(self.topology, self.peers)
+        if self.heartbeat_timeout_s <= self.heartbeat_ivl_s:
+            raise ConfigError(
+                f"runtime.heartbeat_timeout_s ({self.heartbeat_timeout_s}) must exceed "
+                f"heartbeat_ivl_s ({self.heartbeat_ivl_s})"
+            )
+        if self.curve and not self.keys_dir:
+            raise ConfigError("runtime.curve: true needs runtime.keys_dir (make one with `coteach keys generate DIR`)")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything the runtime reads from a config file."""
+
+    seed: int = field_with(0, bounds=(0, 2**31 - 1))
+    batch_size: int = field_with(4, bounds=(1, 4096))
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+
+
+def peer_seed(seed: int, rank: int) -> int:
+    """Each peer starts from a different initialisation (the paper's 'different seeds')."""
+    return seed * 1009 + 7919 * (rank + 1)

@@ -1,0 +1,91 @@
+"""The contract between the co-teaching runtime and a task (optical flow, stereo, ...).
+
+The runtime knows nothing about what the arrays mean. It asks the task for:
+
+- the data: :meth:`Task.dataset_size` and :meth:`Task.make_batch` (uint8 arrays, built on the
+  coordinator side from sample indices), and :meth:`Task.draw_theta` (augmentation parameters drawn
+  once per step on the coordinator, so every peer builds the identical augmented input);
+- a network per peer: :meth:`Task.make_peer`, a :class:`TaskPeer` that runs one step in two phases:
+
+  1. ``teach(batch, theta, plan)`` forwards and returns the *teaching maps* this peer offers
+     (e.g. occlusion maps), as numpy arrays in their wire dtype;
+  2. ``learn(teacher_maps, plan)`` receives the maps of the peer(s) that teach it (routed by
+     :mod:`coteach.runtime.topology`), computes its loss, updates its weights and returns scalars.
+
+- :meth:`Task.exchange_spec`: the exact names, dtypes and shapes of the teaching maps for a step, so
+  that the distributed runtime can validate every map that arrives on a socket.
+
+Both runtimes (in-process and distributed) drive the same :class:`TaskPeer` code with the same
+arrays, which is what makes them equal step for step.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping, Protocol
+
+import numpy as np
+
+from coteach.runtime.schedule import StepPlan
+
+Arrays = dict[str, np.ndarray]
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """Expected dtype and exact shape of one named array."""
+
+    dtype: str
+    shape: tuple[int, ...]
+
+    def check(self, name: str, array: np.ndarray) -> None:
+        if array.dtype != np.dtype(self.dtype) or tuple(array.shape) != self.shape:
+            raise ValueError(
+                f"array {name!r}: expected {self.dtype}{list(self.shape)}, "
+                f"got {array.dtype}{list(array.shape)}"
+            )
+
+
+class TaskPeer(Protocol):
+    """One network with its optimiser; lives in one process (or one slot of the local runtime)."""
+
+    def teach(self, batch: Arrays, theta: Arrays, plan: StepPlan) -> Arrays:
+        """Forward pass; returns this peer's teaching maps (see :meth:`Task.exchange_spec`)."""
+
+    def learn(self, teacher_maps: Arrays, plan: StepPlan) -> dict[str, float]:
+        """Loss with the teacher's maps, backward, optimiser step; returns named scalars.
+
+        Must contain ``loss``; tasks add their parts (e.g. ``loss_ph``) and statistics.
+        """
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to resume exactly (weights, optimiser state)."""
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        ...
+
+
+class Task(Protocol):
+    """A co-teaching task: data, augmentation parameters, peers and the exchanged maps."""
+
+    name: str
+
+    def dataset_size(self) -> int:
+        """Number of training samples; the runtime shuffles indices in ``range(dataset_size())``."""
+
+    def make_batch(self, indices: list[int], rng: np.random.Generator) -> Arrays:
+        """Load and crop the samples ``indices`` into a batch of uint8 arrays."""
+
+    def batch_spec(self, batch_size: int) -> dict[str, ArraySpec]:
+        """Exact dtypes and shapes of :meth:`make_batch`'s arrays (for validation on the wire)."""
+
+    def draw_theta(self, rng: np.random.Generator, batch_size: int) -> Arrays:
+        """Augmentation parameters for one step (float32/int64 arrays), identical for all peers."""
+
+    def theta_spec(self, batch_size: int) -> dict[str, ArraySpec]:
+        ...
+
+    def exchange_spec(self, batch_size: int, plan: StepPlan) -> dict[str, ArraySpec]:
+        """The teaching maps every peer sends at this step."""
+
+    def make_peer(self, rank: int, seed: int, device: str = "cpu") -> TaskPeer:
+        """A fresh network for peer ``rank``, initialised from ``seed``."""

@@ -1,0 +1,1 @@
+"""The ``coteach`` command: launch, worker, coordinator, eval, infer, export, plot."""

@@ -1,0 +1,61 @@
+"""``coteach`` command line. Every user error is one line on stderr and exit status 2 (``--debug``
+shows the traceback)."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from coteach.runtime.checkpoint import CheckpointError
+from coteach.runtime.config import ConfigError
+from coteach.runtime.run_dir import RunDirError
+
+USER_ERRORS: tuple[type[BaseException], ...] = (ConfigError, CheckpointError, RunDirError)
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="YAML config (see configs/)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a config value, e.g. --set model.fmm=false (repeatable)")
+    p.add_argument("--peers", type=int, help="number of networks (runtime.peers)")
+    p.add_argument("--topology", choices=["pair", "ring", "mean", "self"], help="runtime.topology")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="coteach", description=__doc__.split("\n")[0])
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    launch = sub.add_parser("launch", help="train N co-teaching networks",
+                            description="Train N co-teaching networks and write a run folder.")
+    _add_config_args(launch)
+    launch.add_argument("--runtime", choices=["local", "distributed"], help="runtime.kind")
+    launch.add_argument("--steps", type=int, help="stop after this many steps (checkpoint at the end)")
+    launch.add_argument("--run-dir", help="run folder (default runs/<config>-<time>)")
+    launch.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR")
+    launch.add_argument("--no-live", action="store_true", help="plain log lines instead of the live console")
+    launch.set_defaults(func=_cmd_launch)
+    return parser
+
+
+def _cmd_launch(args: argparse.Namespace) -> int:
+    from launcher.launch import launch
+
+    return launch(args)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except USER_ERRORS as exc:
+        if args.debug:
+            raise
+        print(f"coteach: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
