@@ -7,6 +7,7 @@ from typing import Any, Callable
 from coteach.flow.task import FlowConfig, FlowTask
 from coteach.runtime.run_config import RunConfig
 from coteach.runtime.task import Task
+from coteach.toy.task import ToyConfig, ToyTask
 
 
 @dataclass(frozen=True)
@@ -18,4 +19,5 @@ class TaskEntry:
 
 TASKS: dict[str, TaskEntry] = {
     "flow": TaskEntry("flow", FlowConfig, FlowTask),
+    "toy": TaskEntry("toy", ToyConfig, ToyTask),
 }
