@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Sequence
 
 from coteach.runtime.checkpoint import CheckpointError
+from coteach.runtime.coordinator import RunFailed
 from coteach.runtime.config import ConfigError
 from coteach.runtime.run_dir import RunDirError
 
@@ -36,6 +37,13 @@ def build_parser() -> argparse.ArgumentParser:
     launch.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR")
     launch.add_argument("--no-live", action="store_true", help="plain log lines instead of the live console")
     launch.set_defaults(func=_cmd_launch)
+
+    worker = sub.add_parser("worker", help="run one peer that joins a coordinator",
+                            description="Run one peer process that joins a coordinator (any host).")
+    from launcher.worker import add_arguments, worker as run_worker
+
+    add_arguments(worker)
+    worker.set_defaults(func=run_worker)
     return parser
 
 
@@ -55,6 +63,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"coteach: error: {exc}", file=sys.stderr)
         return 2
+    except RunFailed as exc:
+        if args.debug:
+            raise
+        print(f"coteach: run failed: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

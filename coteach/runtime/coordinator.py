@@ -1,0 +1,424 @@
+"""The coordinator: owns the data order and the schedule, relays teaching maps, commits checkpoints.
+
+One step (DESIGN section 4)::
+
+    STEP{run_id, incarnation, step, epoch, R, lambda2, lr} + batch + theta  -> every peer
+    MAPS{step} + teaching maps                                              <- every peer
+    TEACH{step} + the maps of its teacher(s) (same bytes; a mean for 'mean') -> every peer
+    DONE{step, losses, timings}                                             <- every peer
+
+The next step's inputs are prepared in a background thread while the peers compute. Every wait is
+bounded: a peer process that exits is seen at once (the supervisor), a stopped or unreachable one by
+its missing heartbeats, a hung one by the step deadline (k x rolling median step time, with a
+floor). A fault stops the step; with restarts left, every peer restarts from the last committed
+checkpoint under a new incarnation (stale messages are dropped), else the run fails with a message
+naming the peer, the step and the cause.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import signal
+import statistics
+import threading
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol, Sequence
+
+import zmq
+
+from coteach.runtime import protocol
+from coteach.runtime.checkpoint import CheckpointError, Manifest, PeerFile, commit_manifest, read_latest
+from coteach.runtime.local import RunObserver, RunResult
+from coteach.runtime.metrics import MetricsLog, step_record
+from coteach.runtime.run_config import RunConfig
+from coteach.runtime.sampler import StepInputs, StepSource
+from coteach.runtime.schedule import plan_step
+from coteach.runtime.sockets import CurveKeys, coordinator_socket
+from coteach.runtime.task import Task
+from coteach.runtime.topology import mean_maps, teachers
+
+
+class RunFailed(RuntimeError):
+    """The run cannot go on (a peer failed with no restarts left, peers never joined, ...)."""
+
+
+class PeerFault(Exception):
+    def __init__(self, rank: int, step: int, cause: str):
+        super().__init__(f"peer {rank} at step {step}: {cause}")
+        self.rank, self.step, self.cause = rank, step, cause
+
+
+class PeerSupervisor(Protocol):
+    """Starts and watches the peer processes of this host (None for peers started elsewhere)."""
+
+    def exited(self) -> list[tuple[int, int]]:
+        """(rank, exit status) of peers whose process has ended."""
+
+    def restart_all(self) -> None:
+        """Stop every peer process and start a fresh one per rank."""
+
+
+class KeyRanks(Protocol):
+    """CURVE: the rank a peer has, from its authenticated public key (z85 str) or None if unknown."""
+
+    def __call__(self, public_key: str) -> int | None: ...
+
+
+@dataclass
+class Slot:
+    rank: int
+    routing_id: bytes
+    pid: int
+    host: str
+    device: str
+    user_id: str | None = None
+    last_seen: float = field(default_factory=time.monotonic)
+    bad: int = 0
+
+
+class Coordinator:
+    """Drives N peers through the co-teaching steps of one run."""
+
+    def __init__(self, task: Task, run: RunConfig, run_dir: str | Path, *, run_id: str, config_text: str,
+                 bind: str, observer: RunObserver | None = None, supervisor: PeerSupervisor | None = None,
+                 curve: CurveKeys | None = None, key_ranks: KeyRanks | None = None,
+                 telemetry_bind: str | None = None):
+        self.task, self.run, self.run_dir = task, run, Path(run_dir)
+        self.run_id, self.config_text = run_id, config_text
+        self.wire_hash = protocol.config_hash(config_text)
+        self.observer = observer or RunObserver()
+        self.supervisor = supervisor
+        self.key_ranks = key_ranks
+        rt = run.runtime
+        self.n = rt.peers
+        self.ctx = zmq.Context()
+        self.sock = coordinator_socket(self.ctx, bind, self.n, rt.heartbeat_ivl_s, rt.heartbeat_timeout_s, curve)
+        self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.pub = None
+        if telemetry_bind:
+            self.pub = self.ctx.socket(zmq.PUB)
+            self.pub.setsockopt(zmq.LINGER, 0)
+            self.pub.setsockopt(zmq.SNDHWM, 100)
+            self.pub.bind(telemetry_bind)
+        self.source = StepSource(task, run.seed, run.batch_size, run.schedule.epoch_size)
+        self.slots: dict[int, Slot] = {}
+        self.by_id: dict[bytes, Slot] = {}
+        self.incarnation = 0
+        self.rejected: collections.Counter[str] = collections.Counter()
+        self.step_times: collections.deque[float] = collections.deque(maxlen=20)
+        self._stop_requested = False
+        self._last_ping = 0.0
+        self._ping_seq = 0
+        self.relay_s: collections.deque[float] = collections.deque(maxlen=100)
+
+    # -- public -----------------------------------------------------------------------------------
+    def request_stop(self) -> None:
+        self._stop_requested = True
+
+    def train(self, steps: int | None = None, resume: bool = False) -> RunResult:
+        start = read_latest(self.run_dir).step if resume else 0
+        total = self.run.schedule.total_steps
+        end = total if steps is None else min(total, start + steps)
+        log = MetricsLog(self.run_dir, resume_step=start if resume else None)
+        result = RunResult(steps_done=start)
+        restarts = 0
+        restore_from: int | None = start if resume else None
+        previous = None
+        if threading.current_thread() is threading.main_thread():
+            previous = signal.signal(signal.SIGINT, lambda *_: self.request_stop())
+        t_run = time.perf_counter()
+        self.observer.on_start(start, end)
+        try:
+            while True:
+                try:
+                    self._join()
+                    if restore_from is not None:
+                        self._restore(restore_from)
+                    first = result.steps_done
+                    self._steps(first, end, log, result)
+                    result.checkpoint = self._checkpoint(result.steps_done)
+                    self._stop_peers("run finished")
+                    return result
+                except PeerFault as fault:
+                    self.observer.on_event(f"fault: {fault}")
+                    if restarts >= self.run.runtime.max_restarts:
+                        self._stop_peers(f"giving up: {fault}")
+                        raise RunFailed(
+                            f"peer {fault.rank} failed at step {fault.step}: {fault.cause} "
+                            f"(restarts used {restarts} of runtime.max_restarts={self.run.runtime.max_restarts})"
+                        ) from None
+                    restarts += 1
+                    self.incarnation += 1
+                    try:
+                        restore_from = read_latest(self.run_dir).step
+                    except CheckpointError:
+                        restore_from = None
+                    resume_at = restore_from if restore_from is not None else 0
+                    log.close()
+                    log = MetricsLog(self.run_dir, resume_step=resume_at)
+                    result.steps_done = resume_at
+                    self.observer.on_event(
+                        f"restart {restarts}/{self.run.runtime.max_restarts}: incarnation {self.incarnation}, "
+                        f"continuing at step {resume_at}")
+                    self._forget_peers()
+                    if self.supervisor is not None:
+                        self.supervisor.restart_all()
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
+            log.close()
+            result.wall_s = time.perf_counter() - t_run
+
+    def close(self) -> None:
+        self.sock.close(0)
+        if self.pub is not None:
+            self.pub.close(0)
+        self.ctx.term()
+
+    # -- membership -------------------------------------------------------------------------------
+    def _forget_peers(self) -> None:
+        self.slots.clear()
+        self.by_id.clear()
+
+    def _free_rank(self, hint: int | None) -> int | None:
+        if hint is not None and 0 <= hint < self.n and hint not in self.slots:
+            return hint
+        return next((r for r in range(self.n) if r not in self.slots), None)
+
+    def _admit(self, rid: bytes, msg: protocol.Message, user_id: str | None) -> None:
+        reason = protocol.check_hello(msg, self.task.name, self.wire_hash)
+        rank: int | None = None
+        if reason is None:
+            if self.key_ranks is not None:
+                rank = self.key_ranks(user_id or "")
+                if rank is None:
+                    reason = "public key not in the allow-list"
+                elif rank in self.slots:
+                    reason = f"rank {rank} (from the key) is already taken"
+            else:
+                rank = self._free_rank(msg.fields["rank"])
+                if rank is None:
+                    reason = f"the run already has its {self.n} peers"
+        if reason is not None:
+            self.rejected["hello"] += 1
+            self.observer.on_event(f"rejected a peer from {msg.fields['host']}: {reason}")
+            self._send(rid, protocol.reject(reason, retryable=False))
+            return
+        assert rank is not None
+        slot = Slot(rank, rid, msg.fields["pid"], msg.fields["host"], msg.fields["device"], user_id)
+        self.slots[rank] = slot
+        self.by_id[rid] = slot
+        self._send(rid, protocol.welcome(rank, self.run_id, self.incarnation, self.config_text))
+        self.observer.on_event(f"peer {rank} joined (pid {slot.pid} on {slot.host})")
+
+    def _join(self) -> None:
+        deadline = time.monotonic() + self.run.runtime.join_timeout_s
+        while len(self.slots) < self.n:
+            if time.monotonic() > deadline:
+                raise RunFailed(f"only {len(self.slots)} of {self.n} peers joined within "
+                                f"{self.run.runtime.join_timeout_s:.0f} s (is `coteach worker --connect "
+                                f"{self.endpoint}` running on every host?)")
+            self._check_processes(step=-1)
+            self._poll_once(timeout_s=0.1, step=-1, want=None, got={})
+            if self._stop_requested:
+                raise RunFailed("interrupted while waiting for peers to join")
+        now = time.monotonic()
+        for s in self.slots.values():
+            s.last_seen = now
+
+    # -- the message loop -------------------------------------------------------------------------
+    def _send(self, rid: bytes, frames: Sequence) -> None:
+        try:
+            protocol.send(self.sock, frames, rid)
+        except zmq.ZMQError as exc:  # ROUTER_MANDATORY: the peer is gone
+            slot = self.by_id.get(rid)
+            if slot is not None:
+                raise PeerFault(slot.rank, -1, f"unreachable ({exc.strerror})") from None
+
+    def _broadcast(self, frames: Sequence) -> None:
+        for slot in list(self.slots.values()):
+            self._send(slot.routing_id, frames)
+
+    def _check_processes(self, step: int) -> None:
+        if self.supervisor is None:
+            return
+        for rank, status in self.supervisor.exited():
+            raise PeerFault(rank, step, f"process exited with status {status}")
+
+    def _check_heartbeats(self, step: int) -> None:
+        now = time.monotonic()
+        timeout = self.run.runtime.heartbeat_timeout_s
+        for slot in self.slots.values():
+            if now - slot.last_seen > timeout:
+                raise PeerFault(slot.rank, step, f"no heartbeat for {now - slot.last_seen:.1f} s "
+                                                 f"(stopped, frozen or unreachable)")
+        if now - self._last_ping >= self.run.runtime.heartbeat_ivl_s:
+            self._last_ping = now
+            self._ping_seq += 1
+            self._broadcast(protocol.ping(self._ping_seq))
+
+    def _poll_once(self, timeout_s: float, step: int, want: str | None, got: dict,
+                   expected: dict | None = None) -> None:
+        """Receive at most one message and file it: a join, a life sign, a wanted reply, or a reject."""
+        if not self.sock.poll(max(0, int(timeout_s * 1000))):
+            return
+        parts = self.sock.recv_multipart(copy=False)
+        rid = bytes(parts[0].buffer)
+        is_hb = rid.endswith(b"/hb")
+        slot = self.by_id.get(rid[:-3] if is_hb else rid)
+        user_id = None
+        try:
+            user_id = parts[1].get("User-Id") if len(parts) > 1 else None
+        except (zmq.ZMQError, AttributeError):
+            user_id = None
+        try:
+            msg = protocol.decode(parts[1:], expected_arrays=expected if want == protocol.MAPS else None,
+                                  allowed_kinds=protocol.PEER_TO_COORD)
+        except protocol.ProtocolError as exc:
+            self._reject(slot, exc.code, str(exc), step)
+            return
+        if slot is None:
+            if msg.kind == protocol.HELLO and not is_hb:
+                if step >= 0:
+                    self._send(rid, protocol.reject("the run is in progress; a restart will readmit peers",
+                                                    retryable=True))
+                    self.rejected["late_hello"] += 1
+                else:
+                    self._admit(rid, msg, user_id)
+            else:
+                self.rejected["unknown_sender"] += 1
+            return
+        if slot.user_id is not None and user_id is not None and user_id != slot.user_id:
+            self._reject(slot, "identity", "message key differs from the peer's key", step)
+            return
+        slot.last_seen = time.monotonic()
+        if msg.kind in (protocol.PING, protocol.PONG):
+            return
+        if msg.kind == protocol.ERROR:
+            raise PeerFault(slot.rank, step, f"raised {msg.fields['message']}")
+        if not protocol.is_current(msg, self.incarnation):
+            self.rejected["stale"] += 1
+            return
+        if msg.kind == want and msg.fields.get("step") == step and slot.rank not in got:
+            got[slot.rank] = msg
+        else:
+            self.rejected["unexpected"] += 1
+
+    def _reject(self, slot: Slot | None, code: str, text: str, step: int) -> None:
+        self.rejected[code] += 1
+        if slot is None:
+            return
+        slot.bad += 1
+        if slot.bad <= 3:
+            self.observer.on_event(f"rejected a message from peer {slot.rank} ({code}: {text[:120]})")
+        if slot.bad >= self.run.runtime.max_bad_messages:
+            raise PeerFault(slot.rank, step, f"sent {slot.bad} invalid messages (last: {code})")
+
+    def _deadline_s(self) -> float:
+        rt = self.run.runtime
+        if not self.step_times:
+            return max(rt.step_deadline_floor_s, 3 * rt.step_deadline_floor_s)
+        return max(rt.step_deadline_floor_s, rt.step_deadline_factor * statistics.median(self.step_times))
+
+    def _collect(self, kind: str, step: int, expected: dict | None = None,
+                 deadline_s: float | None = None) -> dict[int, protocol.Message]:
+        got: dict[int, protocol.Message] = {}
+        limit = self._deadline_s() if deadline_s is None else deadline_s
+        deadline = time.monotonic() + limit
+        tick = min(0.05, self.run.runtime.heartbeat_ivl_s / 2)
+        while len(got) < self.n:
+            self._check_processes(step)
+            self._check_heartbeats(step)
+            if time.monotonic() > deadline:
+                late = min(r for r in range(self.n) if r not in got)
+                raise PeerFault(late, step, f"no {kind} within the step deadline of {limit:.1f} s (hung?)")
+            self._poll_once(tick, step, kind, got, expected)
+        return got
+
+    # -- steps --------------------------------------------------------------------------------------
+    def _steps(self, first: int, end: int, log: MetricsLog, result: RunResult) -> None:
+        rt = self.run.runtime
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="coteach-prefetch")
+        future: Future[StepInputs] | None = pool.submit(self.source.inputs, first) if first < end else None
+        try:
+            for step in range(first, end):
+                if self._stop_requested:
+                    result.interrupted = True
+                    self.observer.on_event(f"interrupted: checkpointing step {step}")
+                    return
+                t0 = time.perf_counter()
+                plan = plan_step(self.run.schedule, step)
+                assert future is not None
+                inputs = future.result()
+                future = pool.submit(self.source.inputs, step + 1) if step + 1 < end else None
+                self._broadcast(protocol.step(self.run_id, self.incarnation, plan, inputs.batch, inputs.theta))
+                spec = self.task.exchange_spec(self.run.batch_size, plan)
+                maps = self._collect(protocol.MAPS, step, expected=spec)
+                t_relay = time.perf_counter()
+                for rank, slot in self.slots.items():
+                    src = teachers(rt.topology, rank, self.n)
+                    arrays = (maps[src[0]].arrays if len(src) == 1
+                              else mean_maps([maps[r].arrays for r in src]))
+                    self._send(slot.routing_id, protocol.teach(self.incarnation, step, arrays))
+                relay = time.perf_counter() - t_relay
+                self.relay_s.append(relay)
+                dones = self._collect(protocol.DONE, step)
+                wall = time.perf_counter() - t0
+                self.step_times.append(wall)
+                records = []
+                for rank in range(self.n):
+                    d = dones[rank].fields
+                    compute = d["timings"].get("teach_s", 0.0) + d["timings"].get("learn_s", 0.0)
+                    records.append(step_record(plan, rank, d["losses"], compute))
+                log.write(records)
+                result.final = records
+                result.steps_done = step + 1
+                self.observer.on_step(plan, records)
+                self._publish(plan.step, records, wall, relay)
+                if rt.checkpoint_every and (step + 1) % rt.checkpoint_every == 0 and step + 1 < end:
+                    result.checkpoint = self._checkpoint(step + 1)
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+    def _publish(self, step: int, records: list[dict], wall: float, relay: float) -> None:
+        if self.pub is None:
+            return
+        body = {"run_id": self.run_id, "step": step, "wall_s": wall, "relay_s": relay,
+                "incarnation": self.incarnation, "rejected": dict(self.rejected), "records": records}
+        try:
+            self.pub.send_multipart([b"telemetry", json.dumps(body).encode()], flags=zmq.NOBLOCK)
+        except zmq.ZMQError:
+            pass
+
+    # -- checkpoints --------------------------------------------------------------------------------
+    def _checkpoint(self, step: int) -> Path:
+        rels = {r: f"checkpoints/step_{step:08d}/peer{r}.pt" for r in range(self.n)}
+        for rank, slot in self.slots.items():
+            self._send(slot.routing_id, protocol.ckpt(self.incarnation, step, rels[rank]))
+        acks = self._collect(protocol.ACK, step, deadline_s=max(60.0, self._deadline_s()))
+        files = [PeerFile(r, f"peer{r}.pt", acks[r].fields["sha256"]) for r in range(self.n)]
+        manifest = Manifest(self.run_id, step, self.task.name, self.wire_hash, self.run.runtime.topology, files)
+        path = commit_manifest(self.run_dir, manifest)
+        self.observer.on_event(f"checkpoint at step {step}: {path.parent}")
+        return path
+
+    def _restore(self, step: int) -> None:
+        manifest = read_latest(self.run_dir)
+        if manifest.step != step:
+            raise RunFailed(f"latest checkpoint is step {manifest.step}, expected {step}")
+        for rank, slot in self.slots.items():
+            entry = next(p for p in manifest.peers if p.rank == rank)
+            rel = f"checkpoints/step_{step:08d}/{entry.file}"
+            self._send(slot.routing_id, protocol.restore(self.incarnation, step, rel, entry.sha256))
+        self._collect(protocol.ACK, step, deadline_s=max(60.0, self._deadline_s()))
+        self.observer.on_event(f"peers restored from step {step}")
+
+    def _stop_peers(self, reason: str) -> None:
+        for slot in list(self.slots.values()):
+            try:
+                protocol.send(self.sock, protocol.stop(reason), slot.routing_id)
+            except zmq.ZMQError:
+                pass

@@ -1,0 +1,279 @@
+"""The peer's message loop: one network in one process, driven by the coordinator over a DEALER.
+
+Life of a peer (Paranoid-Pirate style: an explicit loop, explicit timeouts)::
+
+    HELLO -> WELCOME (rank, run id, incarnation, config)   or REJECT -> exit 2
+    loop:  STEP -> teach -> MAPS ; TEACH -> learn -> DONE
+           CKPT -> write state (tmp, fsync, rename) -> ACK(sha256)
+           RESTORE -> load state (sha256 checked) -> ACK
+           STOP -> exit 0
+    a heartbeat thread sends PING on its own socket every heartbeat_ivl_s, so a stopped or
+    unreachable peer is seen by the coordinator; a coordinator silent for heartbeat_timeout_s
+    (while this peer waits) makes the peer exit: nothing is left behind on any host.
+
+The task is built from the config text of WELCOME by a ``build`` callable supplied by the caller
+(the launcher), so this module stays task-agnostic.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import socket as pysocket
+import sys
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import zmq
+
+from coteach.runtime import protocol
+from coteach.runtime.checkpoint import CheckpointError, load_state, save_state
+from coteach.runtime.run_config import RunConfig, peer_seed
+from coteach.runtime.sockets import CurveKeys, peer_socket
+from coteach.runtime.task import ArraySpec, Task, TaskPeer
+
+TaskBuilder = Callable[[str], tuple[Task, RunConfig]]
+
+EXIT_OK, EXIT_REJECTED, EXIT_COORDINATOR_LOST, EXIT_PROTOCOL = 0, 2, 3, 4
+
+
+@dataclass
+class PeerOptions:
+    connect: str
+    run_dir: Path
+    task_name: str
+    rank_hint: int | None = None
+    curve: CurveKeys | None = None
+    join_timeout_s: float = 120.0
+    heartbeat_ivl_s: float = 1.0
+    heartbeat_timeout_s: float = 5.0
+    max_bad_messages: int = 100
+
+
+class CoordinatorLost(RuntimeError):
+    pass
+
+
+def pin_to_core(rank: int) -> int | None:
+    """Pin this process to one of the cores it may use (rank modulo their number)."""
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    cores = sorted(os.sched_getaffinity(0))
+    core = cores[rank % len(cores)]
+    os.sched_setaffinity(0, {core})
+    return core
+
+
+def _check_arrays(arrays: dict, spec: dict[str, ArraySpec], what: str) -> None:
+    if set(arrays) != set(spec):
+        raise protocol.ProtocolError(f"{what}: arrays {sorted(arrays)} != {sorted(spec)}", "names")
+    for name, s in spec.items():
+        try:
+            s.check(name, arrays[name])
+        except ValueError as exc:
+            raise protocol.ProtocolError(f"{what}: {exc}", "shape") from None
+
+
+def parse_faults(faults: tuple[str, ...]) -> dict[tuple[int, int], str]:
+    """``kind:rank:step`` drills (kill, stop, hang, raise) -> {(rank, step): kind}."""
+    out = {}
+    for item in faults:
+        kind, rank, step = item.split(":")
+        out[(int(rank), int(step))] = kind
+    return out
+
+
+def inject_fault(kind: str) -> None:
+    """Fault drills: the peer dies, freezes, spins or raises on purpose (incarnation 0 only)."""
+    if kind == "kill":
+        os.kill(os.getpid(), signal.SIGKILL)
+    elif kind == "stop":
+        os.kill(os.getpid(), signal.SIGSTOP)
+    elif kind == "hang":
+        while True:  # a busy loop: the heartbeat thread still answers
+            pass
+    elif kind == "raise":
+        raise RuntimeError("injected fault")
+
+
+class Heartbeat(threading.Thread):
+    """Sends PING on its own DEALER (routing id ``<data id>/hb``) every interval."""
+
+    def __init__(self, ctx: zmq.Context, opts: PeerOptions, routing_id: bytes):
+        super().__init__(daemon=True, name="coteach-heartbeat")
+        self.sock = peer_socket(ctx, opts.connect, routing_id + b"/hb", opts.heartbeat_ivl_s,
+                                opts.heartbeat_timeout_s, opts.curve)
+        self.ivl = opts.heartbeat_ivl_s
+        self.stopped = threading.Event()
+
+    def run(self) -> None:
+        seq = 0
+        while not self.stopped.wait(self.ivl):
+            try:
+                self.sock.send_multipart(protocol.ping(seq), flags=zmq.NOBLOCK, copy=False)
+            except zmq.ZMQError:
+                pass
+            seq += 1
+        self.sock.close(0)
+
+
+class PeerProcess:
+    """One peer: connects, joins, then serves the coordinator until STOP."""
+
+    def __init__(self, opts: PeerOptions, build: TaskBuilder):
+        self.opts = opts
+        self.build = build
+        self.ctx = zmq.Context()
+        nonce = uuid.uuid4().hex[:8]
+        self.routing_id = f"{pysocket.gethostname()[:40]}:{os.getpid()}:{nonce}".encode()
+        self.sock = peer_socket(self.ctx, opts.connect, self.routing_id, opts.heartbeat_ivl_s,
+                                opts.heartbeat_timeout_s, opts.curve)
+        self.heartbeat: Heartbeat | None = None
+        self.incarnation = 0
+        self.bad = 0
+        self.peer: TaskPeer | None = None
+        self.task: Task | None = None
+        self.run: RunConfig | None = None
+        self.rank = -1
+        self.faults: dict[tuple[int, int], str] = {}
+
+    # -- receiving ------------------------------------------------------------------------------
+    def _recv(self, timeout_s: float) -> protocol.Message:
+        """Next valid coordinator message; PINGs count as life signs and are skipped."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or not self.sock.poll(int(left * 1000)):
+                raise CoordinatorLost(f"no message from the coordinator for {timeout_s:.1f} s")
+            try:
+                msg = protocol.recv(self.sock, allowed_kinds=protocol.COORD_TO_PEER)
+            except protocol.ProtocolError as exc:
+                self.bad += 1
+                print(f"coteach peer: dropped a bad message ({exc.code}: {exc})", file=sys.stderr)
+                if self.bad >= self.opts.max_bad_messages:
+                    raise
+                continue
+            if msg.kind in (protocol.PING, protocol.PONG):
+                deadline = time.monotonic() + timeout_s
+                continue
+            if "incarnation" in msg.fields and msg.fields["incarnation"] < self.incarnation:
+                continue  # stale, from before a restart
+            return msg
+
+    # -- life cycle -----------------------------------------------------------------------------
+    def join(self) -> protocol.Message:
+        protocol.send(self.sock, protocol.hello(self.opts.task_name, None, pid=os.getpid(),
+                                                host=pysocket.gethostname()[:255], device="cpu",
+                                                rank=self.opts.rank_hint))
+        msg = self._recv(self.opts.join_timeout_s)
+        if msg.kind == protocol.REJECT:
+            raise SystemExit(self._fail(EXIT_REJECTED, f"rejected by the coordinator: {msg.fields['reason']}"))
+        if msg.kind != protocol.WELCOME:
+            raise SystemExit(self._fail(EXIT_PROTOCOL, f"expected WELCOME, got {msg.kind}"))
+        self.rank = msg.fields["rank"]
+        self.incarnation = msg.fields["incarnation"]
+        self.task, self.run = self.build(msg.fields["config"])
+        rt = self.run.runtime
+        self.faults = parse_faults(rt.faults)
+        import torch
+
+        torch.set_num_threads(rt.threads)
+        core = pin_to_core(self.rank) if rt.pin_cores else None
+        device = "cpu"
+        if rt.device == "cuda":
+            device = f"cuda:{self.rank % max(1, torch.cuda.device_count())}"
+        self.peer = self.task.make_peer(self.rank, peer_seed(self.run.seed, self.rank), device)
+        self.heartbeat = Heartbeat(self.ctx, self.opts, self.routing_id)
+        self.heartbeat.start()
+        print(f"coteach peer {self.rank}: pid {os.getpid()} core {core} device {device}", file=sys.stderr, flush=True)
+        return msg
+
+    def _fail(self, code: int, text: str) -> int:
+        print(f"coteach peer: {text}", file=sys.stderr, flush=True)
+        return code
+
+    def serve(self) -> int:
+        assert self.peer is not None and self.task is not None and self.run is not None
+        idle = max(self.opts.heartbeat_timeout_s, self.run.runtime.step_deadline_floor_s) * 2
+        while True:
+            msg = self._recv(idle)
+            kind, f = msg.kind, msg.fields
+            if kind == protocol.STOP:
+                return EXIT_OK
+            self.incarnation = max(self.incarnation, f.get("incarnation", self.incarnation))
+            if kind == protocol.STEP:
+                self._step(msg)
+            elif kind == protocol.CKPT:
+                path = self._inside_run_dir(f["path"])
+                sha = save_state(path, self.peer.state_dict())
+                protocol.send(self.sock, protocol.ack(self.incarnation, f["step"], sha, f["path"]))
+            elif kind == protocol.RESTORE:
+                self.peer.load_state_dict(load_state(self._inside_run_dir(f["path"]), f["sha256"]))
+                protocol.send(self.sock, protocol.ack(self.incarnation, f["step"], f["sha256"], f["path"]))
+            # TEACH outside a step, WELCOME or REJECT now: ignored as out of order
+
+    def _inside_run_dir(self, rel: str) -> Path:
+        root = self.opts.run_dir.resolve()
+        path = (root / rel).resolve()
+        if root not in path.parents:
+            raise CheckpointError(f"checkpoint path {rel!r} lies outside the run folder {root}")
+        return path
+
+    def _step(self, msg: protocol.Message) -> None:
+        assert self.peer is not None and self.task is not None and self.run is not None
+        plan, batch, theta = protocol.split_step(msg)
+        bs = self.run.batch_size
+        _check_arrays(batch, self.task.batch_spec(bs), "STEP batch")
+        _check_arrays(theta, self.task.theta_spec(bs), "STEP theta")
+        if self.incarnation == 0 and (self.rank, plan.step) in self.faults:
+            inject_fault(self.faults[(self.rank, plan.step)])
+        t0 = time.perf_counter()
+        maps = self.peer.teach(batch, theta, plan)
+        t1 = time.perf_counter()
+        protocol.send(self.sock, protocol.maps(self.incarnation, plan.step, maps))
+        while True:
+            msg = self._recv(max(self.opts.heartbeat_timeout_s, self.run.runtime.step_deadline_floor_s) * 2)
+            if msg.kind == protocol.STOP:
+                raise SystemExit(EXIT_OK)
+            if msg.kind == protocol.TEACH and msg.fields["step"] == plan.step:
+                break
+            if msg.kind == protocol.STEP:  # the coordinator restarted the step (a restore follows)
+                return self._step(msg)
+        t2 = time.perf_counter()
+        _check_arrays(msg.arrays, self.task.exchange_spec(bs, plan), "TEACH")
+        scalars = self.peer.learn(msg.arrays, plan)
+        t3 = time.perf_counter()
+        protocol.send(self.sock, protocol.done(self.incarnation, plan.step, scalars,
+                                               {"teach_s": t1 - t0, "wait_s": t2 - t1, "learn_s": t3 - t2}))
+
+    def close(self) -> None:
+        if self.heartbeat is not None:
+            self.heartbeat.stopped.set()
+            self.heartbeat.join(timeout=2)
+        self.sock.close(0)
+        self.ctx.term()
+
+
+def run_peer(opts: PeerOptions, build: TaskBuilder) -> int:
+    """Entry point of a peer process; returns its exit status."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the coordinator's to handle
+    proc = PeerProcess(opts, build)
+    try:
+        proc.join()
+        return proc.serve()
+    except CoordinatorLost as exc:
+        return proc._fail(EXIT_COORDINATOR_LOST, str(exc))
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    except Exception as exc:  # report the peer's own failure to the coordinator, then exit
+        try:
+            protocol.send(proc.sock, protocol.error(proc.incarnation, -1, f"{type(exc).__name__}: {exc}"))
+            time.sleep(0.2)
+        except Exception:  # noqa: BLE001 - best effort
+            pass
+        raise
+    finally:
+        proc.close()
