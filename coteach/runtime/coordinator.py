@@ -164,6 +164,7 @@ class Coordinator:
                         f"restart {restarts}/{self.run.runtime.max_restarts}: incarnation {self.incarnation}, "
                         f"continuing at step {resume_at}")
                     self._forget_peers()
+                    self.step_times.clear()
                     if self.supervisor is not None:
                         self.supervisor.restart_all()
         finally:
@@ -228,6 +229,9 @@ class Coordinator:
         now = time.monotonic()
         for s in self.slots.values():
             s.last_seen = now
+        self.observer.on_peers([{"rank": s.rank, "pid": s.pid, "host": s.host, "device": s.device,
+                                 "incarnation": self.incarnation} for s in sorted(self.slots.values(),
+                                                                                   key=lambda s: s.rank)])
 
     # -- the message loop -------------------------------------------------------------------------
     def _send(self, rid: bytes, frames: Sequence) -> None:
@@ -319,8 +323,8 @@ class Coordinator:
 
     def _deadline_s(self) -> float:
         rt = self.run.runtime
-        if not self.step_times:
-            return max(rt.step_deadline_floor_s, 3 * rt.step_deadline_floor_s)
+        if not self.step_times:  # the first step of an incarnation includes the peers' start-up
+            return max(rt.step_deadline_floor_s, rt.join_timeout_s)
         return max(rt.step_deadline_floor_s, rt.step_deadline_factor * statistics.median(self.step_times))
 
     def _collect(self, kind: str, step: int, expected: dict | None = None,

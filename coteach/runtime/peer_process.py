@@ -175,6 +175,8 @@ class PeerProcess:
             raise SystemExit(self._fail(EXIT_PROTOCOL, f"expected WELCOME, got {msg.kind}"))
         self.rank = msg.fields["rank"]
         self.incarnation = msg.fields["incarnation"]
+        self.heartbeat = Heartbeat(self.ctx, self.opts, self.routing_id)
+        self.heartbeat.start()  # before the (possibly slow) task build: the coordinator is watching
         self.task, self.run = self.build(msg.fields["config"])
         rt = self.run.runtime
         self.faults = parse_faults(rt.faults)
@@ -186,8 +188,6 @@ class PeerProcess:
         if rt.device == "cuda":
             device = f"cuda:{self.rank % max(1, torch.cuda.device_count())}"
         self.peer = self.task.make_peer(self.rank, peer_seed(self.run.seed, self.rank), device)
-        self.heartbeat = Heartbeat(self.ctx, self.opts, self.routing_id)
-        self.heartbeat.start()
         print(f"coteach peer {self.rank}: pid {os.getpid()} core {core} device {device}", file=sys.stderr, flush=True)
         return msg
 

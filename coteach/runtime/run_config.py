@@ -13,6 +13,9 @@ from coteach.runtime.schedule import ScheduleConfig
 from coteach.runtime.topology import check_topology
 
 
+FAULT_KINDS = ("kill", "stop", "hang", "raise")
+
+
 @dataclass(frozen=True)
 class RuntimeConfig:
     """How the peers run: in one process (``local``) or one process each (``distributed``)."""
@@ -36,7 +39,7 @@ class RuntimeConfig:
     max_bad_messages: int = field_with(100, bounds=(1, None))
     curve: bool = False
     keys_dir: Optional[str] = None
-    faults: tuple[str, ...] = field(default=(), metadata={"help": "fault injection, e.g. kill:1:5"})
+    faults: tuple[str, ...] = field(default=(), metadata={"help": "fault drills KIND:RANK:STEP, e.g. kill:1:5"})
 
     def validate(self) -> None:
         check_topology(self.topology, self.peers)
@@ -45,6 +48,13 @@ class RuntimeConfig:
                 f"runtime.heartbeat_timeout_s ({self.heartbeat_timeout_s}) must exceed "
                 f"heartbeat_ivl_s ({self.heartbeat_ivl_s})"
             )
+        for item in self.faults:
+            parts = item.split(":")
+            if (len(parts) != 3 or parts[0] not in FAULT_KINDS or not parts[1].isdigit()
+                    or not parts[2].isdigit() or int(parts[1]) >= self.peers):
+                raise ConfigError(
+                    f"runtime.faults: {item!r} is not KIND:RANK:STEP with KIND one of "
+                    f"{', '.join(FAULT_KINDS)} and RANK < peers ({self.peers})")
         if self.curve and not self.keys_dir:
             raise ConfigError("runtime.curve: true needs runtime.keys_dir (make one with `coteach keys generate DIR`)")
 

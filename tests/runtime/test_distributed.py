@@ -1,0 +1,209 @@
+"""The distributed runtime on the toy task: equal to the local runtime, resumable, fault tolerant,
+no process left behind. (The flow task's equivalence is in tests/flow/test_distributed_flow.py.)"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from coteach.config import config_from_mapping
+from coteach.runtime.coordinator import RunFailed
+from coteach.runtime.local import LocalRuntime, RunObserver
+from coteach.runtime.metrics import read_metrics
+from coteach.runtime.run_dir import create_run_dir
+from launcher.distributed import launch_distributed
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def toy_config(peers=2, topology="pair", epochs=6, epoch_size=5, sleep=0.0, **runtime):
+    rt = dict(kind="distributed", peers=peers, topology=topology, heartbeat_ivl_s=0.2,
+              heartbeat_timeout_s=1.5, step_deadline_floor_s=2.0, step_deadline_factor=5.0,
+              join_timeout_s=60.0)
+    rt.update(runtime)
+    return config_from_mapping({
+        "task": "toy", "seed": 5, "batch_size": 8,
+        "schedule": {"epochs": epochs, "epoch_size": epoch_size, "lr": 0.01, "lr_decay": 0.9},
+        "runtime": rt,
+        "toy": {"dim": 4, "samples": 64, "step_sleep_s": sleep},
+    })
+
+
+class Recorder(RunObserver):
+    def __init__(self):
+        self.events: list[tuple[float, str]] = []
+        self.steps: list[tuple[float, int]] = []
+        self.peers: list[dict] = []
+        self.affinity: dict[int, set[int]] = {}
+
+    def on_peers(self, peers):
+        self.peers.extend(peers)
+        for p in peers:
+            try:
+                self.affinity[p["pid"]] = os.sched_getaffinity(p["pid"])
+            except ProcessLookupError:
+                pass
+
+    def on_step(self, plan, records):
+        self.steps.append((time.monotonic(), plan.step))
+        if plan.step == 1:  # peers are pinned once they joined: read it while they run
+            for p in self.peers:
+                try:
+                    self.affinity[p["pid"]] = os.sched_getaffinity(p["pid"])
+                except ProcessLookupError:
+                    pass
+
+    def on_event(self, text):
+        self.events.append((time.monotonic(), text))
+
+
+def run_distributed(cfg, run_dir, steps=None, resume=False, observer=None):
+    run_dir = Path(run_dir)
+    if not resume:
+        info = create_run_dir(run_dir, cfg.yaml_text(), cfg.task, cfg.config_hash())
+    else:
+        from coteach.runtime.run_dir import open_run_dir
+
+        info, _ = open_run_dir(run_dir)
+    task = cfg.entry.build(cfg.task_config, cfg.run)
+    return launch_distributed(cfg, task, run_dir, info, steps=steps, resume=resume,
+                              observer=observer or RunObserver())
+
+
+def run_local(cfg, run_dir, steps=None):
+    cfg = cfg.replace_run(kind="local")
+    task = cfg.entry.build(cfg.task_config, cfg.run)
+    LocalRuntime(task, cfg.run, run_dir, run_id="local", config_hash="h").train(steps=steps)
+    return read_metrics(Path(run_dir) / "metrics.jsonl")
+
+
+def losses(recs):
+    return [(r["step"], r["peer"], r["loss"]) for r in recs]
+
+
+def assert_gone(pids):
+    """Every pid has ended (a zombie has ended too: it only waits for its new parent to reap it)."""
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/status") as fh:
+                state = next(line for line in fh if line.startswith("State:"))
+        except FileNotFoundError:
+            continue
+        if "Z" not in state.split()[1]:
+            pytest.fail(f"peer process {pid} is still there ({state.strip()})")
+
+
+@pytest.mark.parametrize("peers, topology", [(2, "pair"), (3, "ring"), (3, "mean")])
+def test_distributed_equals_local_bitwise(tmp_path, peers, topology):
+    cfg = toy_config(peers=peers, topology=topology)
+    rec = Recorder()
+    run_distributed(cfg, tmp_path / "dist", observer=rec)
+    dist = read_metrics(tmp_path / "dist" / "metrics.jsonl")
+    local = run_local(cfg, tmp_path / "local")
+    assert len(dist) == peers * 30
+    assert losses(dist) == losses(local)
+    assert_gone([p["pid"] for p in rec.peers])
+
+
+def test_each_peer_is_pinned_to_exactly_one_core(tmp_path):
+    rec = Recorder()
+    run_distributed(toy_config(sleep=0.02), tmp_path / "run", steps=4, observer=rec)
+    assert len(rec.affinity) == 2
+    for pid, cores in rec.affinity.items():
+        assert len(cores) == 1, f"peer {pid} may run on cores {cores}"
+    if len(os.sched_getaffinity(0)) > 1:
+        assert len(set().union(*rec.affinity.values())) == 2, "the two peers share a core"
+
+
+def test_resume_equals_straight_run(tmp_path):
+    cfg = toy_config()
+    run_distributed(cfg, tmp_path / "straight", steps=30)
+    run_distributed(cfg, tmp_path / "split", steps=15)
+    run_distributed(cfg, tmp_path / "split", steps=15, resume=True)
+    a = read_metrics(tmp_path / "straight" / "metrics.jsonl")
+    b = read_metrics(tmp_path / "split" / "metrics.jsonl")
+    assert losses(a) == losses(b)
+    import torch
+
+    from coteach.runtime.checkpoint import read_latest
+
+    ma, mb = read_latest(tmp_path / "straight"), read_latest(tmp_path / "split")
+    assert ma.step == mb.step == 30
+    for rank in range(2):
+        wa = ma.load_peer(tmp_path / "straight", rank)["weight"]
+        wb = mb.load_peer(tmp_path / "split", rank)["weight"]
+        assert torch.equal(wa, wb)
+
+
+FAULT_BOUND_S = {"kill": 1.0, "stop": 1.5 + 1.0, "hang": 2.0 + 1.0}
+
+
+@pytest.mark.parametrize("kind", ["kill", "stop", "hang"])
+def test_fault_is_detected_in_bound_and_restart_reproduces_the_trace(tmp_path, kind):
+    clean = toy_config(sleep=0.03, checkpoint_every=5)
+    run_distributed(clean, tmp_path / "clean")
+    faulty = toy_config(sleep=0.03, checkpoint_every=5, max_restarts=1, faults=[f"{kind}:1:12"])
+    rec = Recorder()
+    result = run_distributed(faulty, tmp_path / "faulty", observer=rec)
+    assert result.steps_done == 30
+    faults = [(t, e) for t, e in rec.events if e.startswith("fault:")]
+    assert len(faults) == 1 and "peer 1 at step 12" in faults[0][1], rec.events
+    last_good = max(t for t, s in rec.steps if s == 11)
+    assert faults[0][0] - last_good < FAULT_BOUND_S[kind], f"{kind} detected after {faults[0][0] - last_good:.2f} s"
+    a = read_metrics(tmp_path / "clean" / "metrics.jsonl")
+    b = read_metrics(tmp_path / "faulty" / "metrics.jsonl")
+    assert losses(a) == losses(b)
+    assert len({p["pid"] for p in rec.peers}) == 4  # two incarnations of two peers
+    assert_gone([p["pid"] for p in rec.peers])
+
+
+def test_no_restarts_left_fails_naming_peer_step_and_cause(tmp_path):
+    cfg = toy_config(max_restarts=0, faults=["kill:0:7"])
+    rec = Recorder()
+    with pytest.raises(RunFailed, match=r"peer 0 failed at step 7: process exited with status -9"):
+        run_distributed(cfg, tmp_path / "run", observer=rec)
+    assert_gone([p["pid"] for p in rec.peers])
+
+
+def test_cli_exit_status_and_no_orphans_when_a_peer_dies(tmp_path):
+    run_dir = tmp_path / "cli"
+    proc = subprocess.run(
+        [sys.executable, "-m", "launcher.cli", "launch", "--config", str(ROOT / "configs" / "toy.yaml"),
+         "--run-dir", str(run_dir), "--steps", "20", "--no-live",
+         "--set", "runtime.faults=[raise:1:4]", "--set", "runtime.max_restarts=0"],
+        capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 1, proc.stderr
+    assert "peer 1 failed at step 4" in proc.stderr and "injected fault" in proc.stderr
+    left = subprocess.run(["pgrep", "-f", str(run_dir)], capture_output=True, text=True)
+    assert left.stdout.strip() == "", f"processes left behind: {left.stdout}"
+
+
+def test_launcher_killed_takes_its_peers_with_it(tmp_path):
+    """SIGKILL of `coteach launch` itself: the kernel ends the peers (PR_SET_PDEATHSIG)."""
+    run_dir = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "launcher.cli", "launch", "--config", str(ROOT / "configs" / "toy.yaml"),
+         "--run-dir", str(run_dir), "--no-live", "--set", "toy.step_sleep_s=0.2"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if line.startswith("step 2/"):
+                break
+        else:
+            pytest.fail("the run did not start")
+        peers = subprocess.run(["pgrep", "-f", f"launcher.worker.*{run_dir}"], capture_output=True, text=True)
+        pids = [int(p) for p in peers.stdout.split()]
+        assert len(pids) == 2
+        proc.kill()
+        proc.wait(timeout=10)
+        time.sleep(1.0)
+        assert_gone(pids)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
