@@ -85,7 +85,9 @@ class Coordinator:
     def __init__(self, task: Task, run: RunConfig, run_dir: str | Path, *, run_id: str, config_text: str,
                  bind: str, observer: RunObserver | None = None, supervisor: PeerSupervisor | None = None,
                  curve: CurveKeys | None = None, key_ranks: KeyRanks | None = None,
-                 telemetry_bind: str | None = None):
+                 telemetry_bind: str | None = None, ctx: zmq.Context | None = None):
+        if curve is not None and key_ranks is None:
+            raise ValueError("a CURVE coordinator needs key_ranks (the allow-list): ranks come from keys")
         self.task, self.run, self.run_dir = task, run, Path(run_dir)
         self.run_id, self.config_text = run_id, config_text
         self.wire_hash = protocol.config_hash(config_text)
@@ -94,7 +96,8 @@ class Coordinator:
         self.key_ranks = key_ranks
         rt = run.runtime
         self.n = rt.peers
-        self.ctx = zmq.Context()
+        self._own_ctx = ctx is None  # CURVE: the caller's context, where its ZAP handler already runs
+        self.ctx = zmq.Context() if ctx is None else ctx
         self.sock = coordinator_socket(self.ctx, bind, self.n, rt.heartbeat_ivl_s, rt.heartbeat_timeout_s, curve)
         self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self.pub = None
@@ -172,12 +175,16 @@ class Coordinator:
                 signal.signal(signal.SIGINT, previous)
             log.close()
             result.wall_s = time.perf_counter() - t_run
+            result.rejected = dict(self.rejected)
+            if self.rejected:
+                self.observer.on_event(f"rejected messages: {dict(sorted(self.rejected.items()))}")
 
     def close(self) -> None:
         self.sock.close(0)
         if self.pub is not None:
             self.pub.close(0)
-        self.ctx.term()
+        if self._own_ctx:
+            self.ctx.term()
 
     # -- membership -------------------------------------------------------------------------------
     def _forget_peers(self) -> None:
@@ -197,6 +204,8 @@ class Coordinator:
                 rank = self.key_ranks(user_id or "")
                 if rank is None:
                     reason = "public key not in the allow-list"
+                elif not 0 <= rank < self.n:
+                    reason = f"rank {rank} (from the key) is outside this run's {self.n} peers"
                 elif rank in self.slots:
                     reason = f"rank {rank} (from the key) is already taken"
             else:
@@ -278,10 +287,18 @@ class Coordinator:
             user_id = parts[1].get("User-Id") if len(parts) > 1 else None
         except (zmq.ZMQError, AttributeError):
             user_id = None
+        if slot is not None and self.key_ranks is not None and user_id != slot.user_id:
+            # CURVE: the routing id (data or <id>/hb) names a slot; only that slot's key may use it.
+            # Count it against the peer that holds the sending key, if any, not the impersonated one.
+            owner = next((s for s in self.slots.values() if s.user_id == user_id), None)
+            self._reject(owner, "identity", f"a message on peer {slot.rank}'s routing id with another key", step)
+            return
         try:
             msg = protocol.decode(parts[1:], expected_arrays=expected if want == protocol.MAPS else None,
                                   allowed_kinds=protocol.PEER_TO_COORD)
         except protocol.ProtocolError as exc:
+            if exc.code == "version" and not is_hb:  # tell a peer of another version why, once
+                self._send(rid, protocol.reject(str(exc), retryable=False))
             self._reject(slot, exc.code, str(exc), step)
             return
         if slot is None:
@@ -303,10 +320,10 @@ class Coordinator:
             return
         if msg.kind == protocol.ERROR:
             raise PeerFault(slot.rank, step, f"raised {msg.fields['message']}")
-        if not protocol.is_current(msg, self.incarnation):
-            self.rejected["stale"] += 1
+        if not protocol.is_current(msg, self.incarnation, step):
+            self.rejected["stale"] += 1  # another incarnation, or a step that is not this one
             return
-        if msg.kind == want and msg.fields.get("step") == step and slot.rank not in got:
+        if msg.kind == want and slot.rank not in got:
             got[slot.rank] = msg
         else:
             self.rejected["unexpected"] += 1

@@ -40,6 +40,7 @@ class RunResult:
     checkpoint: Path | None = None
     interrupted: bool = False
     wall_s: float = 0.0
+    rejected: dict[str, int] = field(default_factory=dict)  # invalid messages dropped, by code
 
 
 class RunObserver:

@@ -27,6 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import msgpack
+import numpy as np
 import zmq
 
 from coteach.runtime import protocol
@@ -151,10 +153,7 @@ class PeerProcess:
             try:
                 msg = protocol.recv(self.sock, allowed_kinds=protocol.COORD_TO_PEER)
             except protocol.ProtocolError as exc:
-                self.bad += 1
-                print(f"coteach peer: dropped a bad message ({exc.code}: {exc})", file=sys.stderr)
-                if self.bad >= self.opts.max_bad_messages:
-                    raise
+                self._drop(exc)
                 continue
             if msg.kind in (protocol.PING, protocol.PONG):
                 deadline = time.monotonic() + timeout_s
@@ -163,8 +162,21 @@ class PeerProcess:
                 continue  # stale, from before a restart
             return msg
 
+    def _drop(self, exc: protocol.ProtocolError) -> None:
+        self.bad += 1
+        print(f"coteach peer: dropped a bad message ({exc.code}: {exc})", file=sys.stderr)
+        if self.bad >= self.opts.max_bad_messages:
+            raise exc
+
     # -- life cycle -----------------------------------------------------------------------------
     def join(self) -> protocol.Message:
+        # IMMEDIATE: a send blocks until a connection is up (for CURVE: a handshake passed), so wait
+        # for one within the join timeout instead of blocking forever on an unreachable coordinator.
+        if not self.sock.poll(int(self.opts.join_timeout_s * 1000), zmq.POLLOUT):
+            raise CoordinatorLost(
+                f"could not connect to the coordinator at {self.opts.connect} within "
+                f"{self.opts.join_timeout_s:.1f} s (not running or unreachable; with CURVE: this "
+                f"worker's key is not allow-listed or coordinator.key is not the coordinator's)")
         protocol.send(self.sock, protocol.hello(self.opts.task_name, None, pid=os.getpid(),
                                                 host=pysocket.gethostname()[:255], device="cpu",
                                                 rank=self.opts.rank_hint))
@@ -205,7 +217,10 @@ class PeerProcess:
                 return EXIT_OK
             self.incarnation = max(self.incarnation, f.get("incarnation", self.incarnation))
             if kind == protocol.STEP:
-                self._step(msg)
+                try:
+                    self._step(msg)
+                except protocol.ProtocolError as exc:  # arrays that do not fit the task's specs
+                    self._drop(exc)
             elif kind == protocol.CKPT:
                 path = self._inside_run_dir(f["path"])
                 sha = save_state(path, self.peer.state_dict())
@@ -229,7 +244,11 @@ class PeerProcess:
         _check_arrays(batch, self.task.batch_spec(bs), "STEP batch")
         _check_arrays(theta, self.task.theta_spec(bs), "STEP theta")
         if self.incarnation == 0 and (self.rank, plan.step) in self.faults:
-            inject_fault(self.faults[(self.rank, plan.step)])
+            kind = self.faults[(self.rank, plan.step)]
+            if kind == "garbage":
+                self._send_garbage(plan)
+            else:
+                inject_fault(kind)
         t0 = time.perf_counter()
         maps = self.peer.teach(batch, theta, plan)
         t1 = time.perf_counter()
@@ -248,6 +267,32 @@ class PeerProcess:
         t3 = time.perf_counter()
         protocol.send(self.sock, protocol.done(self.incarnation, plan.step, scalars,
                                                {"teach_s": t1 - t0, "wait_s": t2 - t1, "learn_s": t3 - t2}))
+
+    def _send_garbage(self, plan) -> None:
+        """Fault drill: invalid and stale messages from a member of the run, before its real MAPS."""
+        assert self.task is not None and self.run is not None
+        spec = self.task.exchange_spec(self.run.batch_size, plan)
+        good = {n: np.zeros(s.shape, s.dtype) for n, s in spec.items()}
+        name = next(iter(spec))
+        wrong_dtype = dict(good, **{name: good[name].astype(np.float64)})
+        wrong_shape = dict(good, **{name: np.zeros((1,) + good[name].shape, good[name].dtype)})
+        header, *frames = protocol.maps(self.incarnation, plan.step, good)
+        rng = np.random.default_rng(plan.step)
+        for parts in (
+            protocol.maps(self.incarnation, plan.step, wrong_dtype),
+            protocol.maps(self.incarnation, plan.step, wrong_shape),
+            [header],                                              # frame count
+            [header, *frames, b"extra"],                           # frame count
+            [header] + [bytes(f)[:-1] for f in frames],            # byte count
+            [b"\x81" + b"\xa4type" + b"\xc1"],                      # malformed msgpack
+            [bytes(5000)],                                         # oversized header
+            [msgpack.packb({"type": "BOGUS"})],                    # unknown type
+            protocol.maps(self.incarnation, max(0, plan.step - 1), good) if plan.step else
+            protocol.maps(self.incarnation, plan.step + 99, good),  # stale step
+            protocol.maps(self.incarnation + 7, plan.step, good),  # other incarnation
+            [rng.bytes(64), rng.bytes(16)],                        # random bytes
+        ):
+            protocol.send(self.sock, parts)
 
     def close(self) -> None:
         if self.heartbeat is not None:

@@ -13,7 +13,7 @@ from coteach.runtime.schedule import ScheduleConfig
 from coteach.runtime.topology import check_topology
 
 
-FAULT_KINDS = ("kill", "stop", "hang", "raise")
+FAULT_KINDS = ("kill", "stop", "hang", "raise", "garbage")
 
 
 @dataclass(frozen=True)
