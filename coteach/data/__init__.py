@@ -1,0 +1,1 @@
+"""Data for coteach: file formats, dataset readers and synthetic generators (uint8 images, float flow)."""

@@ -1,0 +1,247 @@
+"""The embedded default dataset: textured layers with random affine motion, with GT flow and occlusion.
+
+A sample is a background plus ``layers`` foreground shapes (ellipses and convex polygons), each with
+its own procedural texture and its own affine motion ``M_k`` (frame-1 pixel -> frame-2 pixel), drawn
+back to front. Layer coordinates are frame-1 pixel coordinates, so frame 1 shows each texture as is
+and frame 2 is rendered by inverse mapping, ``I2(y) = T_k(M_k^{-1} y)`` for the topmost layer ``k``
+whose shape contains ``M_k^{-1} y``: frame 2 is exactly frame 1's layers moved (up to bilinear
+texture resampling and uint8 quantisation). Shapes are tested analytically at the continuous
+inverse-mapped positions, so the shapes in both frames are the same sets moved by ``M_k``.
+
+Ground truth, for every frame-1 pixel ``p`` with topmost layer ``k``:
+
+- ``flow = M_k p - p``;
+- ``occlusion`` = ``q = M_k p`` lies outside ``[0, W-1] x [0, H-1]`` or inside the frame-2 shape of
+  a layer in front of ``k``.
+
+The backward quantities (``flow_backward``, ``occlusion_backward``, on frame 2) are given too, so a
+test can feed the GT backward flow to the range-map occlusion.
+
+Everything is deterministic from ``(cfg.seed, index)`` (``np.random.default_rng([seed, index])``).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from coteach.runtime.config import ConfigError, field_with
+
+
+@dataclass(frozen=True)
+class SyntheticConfig:
+    """Size and motion statistics of the synthetic layered pairs."""
+
+    height: int = field_with(192, bounds=(8, 8192))
+    width: int = field_with(256, bounds=(8, 8192))
+    layers: int = field_with(3, bounds=(0, 32), help="moving foreground shapes")
+    max_translation: float = field_with(8.0, bounds=(0.0, None), help="foreground shift, px per axis")
+    max_rotation_deg: float = field_with(10.0, bounds=(0.0, 180.0), help="foreground rotation")
+    scale_range: tuple[float, float] = field_with((0.9, 1.1), bounds=(0.1, 10.0),
+                                                  help="foreground scale change")
+    background_motion: float = field_with(4.0, bounds=(0.0, None),
+                                          help="background displacement, about this many px at most")
+    texture: Literal["noise"] = "noise"
+    seed: int = 0
+
+    def validate(self) -> None:
+        lo_hi = self.scale_range
+        if len(lo_hi) != 2 or lo_hi[0] > lo_hi[1]:
+            raise ConfigError(f"scale_range: expected [low, high] with low <= high, got {list(lo_hi)}")
+
+
+@dataclass(frozen=True)
+class SyntheticSample:
+    """One pair with ground truth. Images uint8 ``[H, W, 3]``; flows float32 ``[H, W, 2]`` (u, v)."""
+
+    img1: np.ndarray
+    img2: np.ndarray
+    flow: np.ndarray                # F12 on frame 1
+    occlusion: np.ndarray           # bool [H, W]: frame-1 pixel not visible in frame 2
+    flow_backward: np.ndarray       # F21 on frame 2
+    occlusion_backward: np.ndarray  # bool [H, W]: frame-2 pixel not visible in frame 1
+
+
+# --------------------------------------------------------------------------------------------------
+# layers: an analytic shape, a texture and an affine motion
+# --------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _Layer:
+    kind: str                 # "background" | "ellipse" | "polygon"
+    params: tuple             # shape parameters in frame-1 coordinates
+    motion: np.ndarray        # [2, 3] frame-1 -> frame-2
+    inverse: np.ndarray       # [2, 3] frame-2 -> frame-1
+
+    def inside(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Whether frame-1 points (x, y) (arrays of one shape) lie in the shape."""
+        if self.kind == "background":
+            return np.ones(x.shape, bool)
+        if self.kind == "ellipse":
+            cx, cy, a, b, cos, sin = self.params
+            dx, dy = x - cx, y - cy
+            u = (dx * cos + dy * sin) * (1.0 / a)
+            v = (dy * cos - dx * sin) * (1.0 / b)
+            return u * u + v * v <= 1.0
+        vx, vy, orient = self.params   # convex polygon, orient = sign of its area
+        ok = np.ones(x.shape, bool)
+        for i in range(len(vx)):
+            j = (i + 1) % len(vx)
+            ex, ey = orient * (vx[j] - vx[i]), orient * (vy[j] - vy[i])
+            # cross(edge, p - v_i) >= 0  <=>  ex * y - ey * x >= ex * vy_i - ey * vx_i
+            ok &= ex * y - ey * x >= ex * vy[i] - ey * vx[i]
+        return ok
+
+
+def _apply(affine: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    a = affine.astype(x.dtype)
+    return a[0, 0] * x + a[0, 1] * y + a[0, 2], a[1, 0] * x + a[1, 1] * y + a[1, 2]
+
+
+def _motion(centre: np.ndarray, shift: np.ndarray, angle: float,
+            scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """``y = c + t + s R(angle) (p - c)`` and its inverse, both [2, 3] float64."""
+    c, s = math.cos(angle), math.sin(angle)
+    lin = scale * np.array([[c, -s], [s, c]])
+    fwd = np.concatenate([lin, (centre + shift - lin @ centre)[:, None]], axis=1)
+    inv_lin = np.linalg.inv(lin)
+    inv = np.concatenate([inv_lin, (-inv_lin @ fwd[:, 2])[:, None]], axis=1)
+    return fwd, inv
+
+
+def _noise_textures(rng: np.random.Generator, n: int, h: int, w: int) -> np.ndarray:
+    """``n`` textures: multi-scale coloured value noise plus soft colour blobs, float32 [n, H, W, 3].
+
+    All textures are built together (one resize per octave over 3n channels, blobs as one matmul).
+    """
+    c = 3 * n
+    tex = np.zeros((h, w, c), np.float32)
+    for cell, amp in ((32, 1.0), (16, 0.8), (8, 0.6), (4, 0.45)):
+        gh, gw = -(-h // cell) + 1, -(-w // cell) + 1
+        small = rng.standard_normal((gh, gw, c), dtype=np.float32) * np.float32(amp)
+        tex += cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC).reshape(h, w, c)
+    tex = tex.reshape(h, w, n, 3)
+    flat = tex.reshape(h * w, c)
+    rms = np.sqrt(np.einsum("pc,pc->c", flat, flat) / (h * w)).reshape(n, 3).mean(1) + 1e-6
+    tex *= (rng.uniform(0.12, 0.2, n) / rms).astype(np.float32)[:, None]
+    tex += rng.uniform(0.25, 0.75, (n, 3)).astype(np.float32)
+    # soft colour blobs: sum_k gy_k(y) gx_k(x) colour_k, separable Gaussians, one matmul
+    nb = 6 * n
+    cx = rng.uniform(0, w, nb)
+    cy = rng.uniform(0, h, nb)
+    r = rng.uniform(0.05, 0.2, nb) * min(h, w)
+    colour = rng.uniform(-0.35, 0.35, (nb, 3)) * (rng.random(nb) < 0.6)[:, None]   # ~3.6 per texture
+    owner = np.repeat(np.arange(n), 6)
+    gx = np.exp(-((np.arange(w)[None, :] - cx[:, None]) ** 2) / (2 * r[:, None] ** 2))   # [nb, W]
+    gy = np.exp(-((np.arange(h)[None, :] - cy[:, None]) ** 2) / (2 * r[:, None] ** 2))   # [nb, H]
+    gx, gy = gx.astype(np.float32), gy.astype(np.float32)
+    rhs = np.zeros((nb, w, n, 3), np.float32)
+    rhs[np.arange(nb), :, owner, :] = colour[:, None, :]
+    rhs *= gx[:, :, None, None]
+    tex += (gy.T @ rhs.reshape(nb, -1)).reshape(h, w, n, 3)
+    return np.ascontiguousarray(np.clip(tex, 0.0, 1.0).transpose(2, 0, 1, 3))
+
+
+def _make_layers(cfg: SyntheticConfig, rng: np.random.Generator) -> list[_Layer]:
+    h, w = cfg.height, cfg.width
+    layers = []
+    # background: shift + small rotation/zoom, corner displacement about background_motion at most
+    centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    half_diag = 0.5 * math.hypot(w - 1, h - 1)
+    bm = cfg.background_motion
+    angle = rng.uniform(-1, 1) * 0.25 * bm / half_diag
+    scale = 1.0 + rng.uniform(-1, 1) * 0.25 * bm / half_diag
+    fwd, inv = _motion(centre, rng.uniform(-0.5, 0.5, 2) * bm, angle, scale)
+    layers.append(_Layer("background", (), fwd, inv))
+    side = min(h, w)
+    for _ in range(cfg.layers):
+        cx, cy = rng.uniform(0.1, 0.9) * w, rng.uniform(0.1, 0.9) * h
+        a = rng.uniform(0.1, 0.28) * side
+        b = a * rng.uniform(0.5, 1.0)
+        phi = rng.uniform(0, math.pi)
+        if rng.random() < 0.5:
+            params: tuple = (cx, cy, a, b, math.cos(phi), math.sin(phi))
+            kind = "ellipse"
+        else:
+            n = int(rng.integers(3, 8))
+            t = np.sort(rng.uniform(0, 2 * math.pi, n))
+            ex, ey = a * np.cos(t), b * np.sin(t)
+            vx = cx + ex * math.cos(phi) - ey * math.sin(phi)
+            vy = cy + ex * math.sin(phi) + ey * math.cos(phi)
+            area2 = np.sum(vx * np.roll(vy, -1) - np.roll(vx, -1) * vy)
+            params = (vx, vy, 1.0 if area2 >= 0 else -1.0)
+            kind = "polygon"
+        shift = rng.uniform(-1, 1, 2) * cfg.max_translation
+        angle = math.radians(rng.uniform(-1, 1) * cfg.max_rotation_deg)
+        scale = rng.uniform(cfg.scale_range[0], cfg.scale_range[1])
+        fwd, inv = _motion(np.array([cx, cy]), shift, angle, scale)
+        layers.append(_Layer(kind, params, fwd, inv))
+    return layers
+
+
+def _outside(x: np.ndarray, y: np.ndarray, h: int, w: int) -> np.ndarray:
+    return (x < 0) | (x > w - 1) | (y < 0) | (y > h - 1)
+
+
+def _to_uint8(img: np.ndarray) -> np.ndarray:
+    return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def make_sample(cfg: SyntheticConfig, index: int) -> SyntheticSample:
+    """Render pair ``index`` of the synthetic dataset ``cfg`` (deterministic from seed and index)."""
+    h, w = cfg.height, cfg.width
+    rng = np.random.default_rng([cfg.seed, index])
+    layers = _make_layers(cfg, rng)
+    textures = _noise_textures(rng, len(layers), h, w)               # [L+1, H, W, 3]
+    gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
+
+    # frame 1: the textures in place; top1 = index of the topmost layer at each pixel
+    top1 = np.zeros((h, w), np.int64)
+    for k in range(1, len(layers)):
+        top1[layers[k].inside(gx, gy)] = k
+    # frame 2: inverse mapping of every layer, back to front; top2 likewise
+    bx, by = _apply(layers[0].inverse, gx, gy)
+    img2 = cv2.remap(textures[0], bx, by, interpolation=cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REFLECT_101)
+    top2 = np.zeros((h, w), np.int64)
+    for k in range(1, len(layers)):
+        px, py = _apply(layers[k].inverse, gx, gy)
+        m2 = layers[k].inside(px, py)
+        if not m2.any():
+            continue
+        tex2 = cv2.remap(textures[k], px, py, interpolation=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REFLECT_101)
+        np.copyto(img2, tex2, where=m2[..., None])
+        top2[m2] = k
+    rows, cols = np.arange(h)[:, None], np.arange(w)[None, :]
+    img1 = textures[top1, rows, cols]
+
+    # flows: the motion of the topmost layer, per pixel
+    motion = np.stack([layer.motion for layer in layers]).astype(np.float32)    # [L+1, 2, 3]
+    inverse = np.stack([layer.inverse for layer in layers]).astype(np.float32)
+    a = motion[top1]                                                            # [H, W, 2, 3]
+    qx = a[..., 0, 0] * gx + a[..., 0, 1] * gy + a[..., 0, 2]
+    qy = a[..., 1, 0] * gx + a[..., 1, 1] * gy + a[..., 1, 2]
+    ai = inverse[top2]
+    px = ai[..., 0, 0] * gx + ai[..., 0, 1] * gy + ai[..., 0, 2]
+    py = ai[..., 1, 0] * gx + ai[..., 1, 1] * gy + ai[..., 1, 2]
+
+    # occlusion of frame 1: target out of frame, or inside the frame-2 shape of a layer in front;
+    # of frame 2 (w.r.t. frame 1): source out of frame, or inside the frame-1 shape of a front layer
+    occ = _outside(qx, qy, h, w)
+    occ_b = _outside(px, py, h, w)
+    for j in range(1, len(layers)):
+        layer = layers[j]
+        ix, iy = _apply(layer.inverse, qx, qy)
+        occ |= (top1 < j) & layer.inside(ix, iy)
+        occ_b |= (top2 < j) & layer.inside(px, py)
+
+    return SyntheticSample(
+        img1=_to_uint8(img1), img2=_to_uint8(img2),
+        flow=np.stack([qx - gx, qy - gy], axis=-1).astype(np.float32), occlusion=occ,
+        flow_backward=np.stack([px - gx, py - gy], axis=-1).astype(np.float32),
+        occlusion_backward=occ_b,
+    )

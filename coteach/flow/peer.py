@@ -1,0 +1,173 @@
+"""One co-teaching AMFlow with its optimiser: the flow task's :class:`~coteach.runtime.task.TaskPeer`.
+
+Teaching maps (float16, at loss resolution ``[B,1,h,w]``):
+
+- ``occ_fw``: O12 with ``O[O > R] = 1`` (the partner's photometric mask is ``1 - occ_fw``);
+- ``occ_bw``: O21, likewise, for the backward direction;
+- ``occ_ss``: O~12 = clip(O*12 - T(O12), 0, 1), only while lambda2 > 0 and ``loss.ss_mask`` is
+  ``ddflow``: high where a pixel is visible for this network but occluded in its augmented view.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from coteach.flow import augment, losses
+from coteach.flow.augment import AugmentConfig
+from coteach.flow.model import AMFlow, ModelConfig
+from coteach.flow.objective import LossConfig, Objective, resize_flow, resize_image
+from coteach.runtime.config import field_with
+from coteach.runtime.schedule import StepPlan
+from coteach.runtime.task import Arrays
+
+MAP_DTYPE = np.float16
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """Adam; the learning rate itself comes from the schedule every step."""
+
+    beta1: float = field_with(0.9, bounds=(0.0, 1.0))
+    beta2: float = field_with(0.999, bounds=(0.0, 1.0))
+    weight_decay: float = field_with(0.0, bounds=(0.0, None))
+    grad_clip: float = field_with(0.0, bounds=(0.0, None), help="max grad norm; 0 = off")
+
+
+def images_to_tensor(batch: np.ndarray, device: torch.device) -> torch.Tensor:
+    """uint8 ``[B,H,W,3]`` -> float ``[B,3,H,W]`` in [0,1]."""
+    t = torch.from_numpy(np.array(batch, dtype=np.uint8, copy=True)).to(device)
+    return t.permute(0, 3, 1, 2).float().div_(255.0)
+
+
+def threshold(occ: torch.Tensor, r: float) -> torch.Tensor:
+    """Algorithm 1: pixels whose occlusion exceeds R(T) count as fully occluded."""
+    return torch.where(occ > r, torch.ones_like(occ), occ)
+
+
+def theta_at_size(theta: dict[str, torch.Tensor], h: int, w: int) -> dict[str, torch.Tensor]:
+    """Theta drawn for ``size = (H, W)`` expressed for maps of ``h x w`` pixels (align_corners=True).
+
+    With ``D = diag((w-1)/(W-1), (h-1)/(H-1))`` an affine ``x -> M x + t`` becomes ``D M D^-1 x + D t``.
+    """
+    big_h, big_w = (int(v) for v in theta["size"].reshape(-1))
+    if (big_h, big_w) == (h, w):
+        return theta
+    d = torch.tensor([(w - 1) / max(1, big_w - 1), (h - 1) / max(1, big_h - 1)], dtype=torch.float32)
+    out = dict(theta)
+    for key in ("affine1", "affine2"):
+        a = theta[key].float()
+        m = a[:, :, :2] * d.view(1, 2, 1) / d.view(1, 1, 2)
+        t = a[:, :, 2] * d.view(1, 2)
+        out[key] = torch.cat([m, t.unsqueeze(-1)], dim=-1)
+    out["size"] = torch.tensor([h, w], dtype=torch.int64)
+    return out
+
+
+def to_wire(t: torch.Tensor) -> np.ndarray:
+    return t.detach().to("cpu", torch.float16).numpy()
+
+
+def from_wire(a: np.ndarray, device: torch.device) -> torch.Tensor:
+    return torch.from_numpy(np.array(a, dtype=np.float32, copy=True)).to(device)
+
+
+class FlowPeer:
+    """AMFlow + Adam + the co-teaching objective; one step = :meth:`teach` then :meth:`learn`."""
+
+    def __init__(self, model_cfg: ModelConfig, loss_cfg: LossConfig, aug_cfg: AugmentConfig,
+                 optim_cfg: OptimConfig, seed: int, device: str = "cpu"):
+        self.device = torch.device(device)
+        torch.manual_seed(seed)
+        self.model = AMFlow(model_cfg).to(self.device)
+        self.objective = Objective(loss_cfg)
+        self.loss_cfg = loss_cfg
+        self.aug_cfg = aug_cfg
+        self.optim_cfg = optim_cfg
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=1e-4,
+                                          betas=(optim_cfg.beta1, optim_cfg.beta2),
+                                          weight_decay=optim_cfg.weight_decay)
+        self._pending: dict[str, Any] | None = None
+
+    # -- phase 1 -----------------------------------------------------------------------------
+    def teach(self, batch: Arrays, theta: Arrays, plan: StepPlan) -> Arrays:
+        self.model.train()
+        img1 = images_to_tensor(batch["img1"], self.device)
+        img2 = images_to_tensor(batch["img2"], self.device)
+        flows_12, flows_21 = self.model(img1, img2)
+        size = self.objective.loss_size(*img1.shape[-2:])
+        o12, o21 = self.objective.occlusion(resize_flow(flows_12[0].detach(), size),
+                                            resize_flow(flows_21[0].detach(), size))
+        o12t, o21t = threshold(o12, plan.R), threshold(o21, plan.R)
+        maps = {"occ_fw": to_wire(o12t), "occ_bw": to_wire(o21t)}
+        pending: dict[str, Any] = dict(img1=img1, img2=img2, flows_12=flows_12, flows_21=flows_21,
+                                       own_fw=o12, own_fw_t=maps["occ_fw"], size=size)
+        if plan.lambda2 > 0:
+            pending.update(self._student_pass(img1, img2, flows_12[0], o12t, theta, size, maps))
+        self._pending = pending
+        return maps
+
+    def _student_pass(self, img1, img2, flow_12, o12t, theta, size, maps) -> dict[str, Any]:
+        """The augmented pair's forward pass and the self-supervision target (DDFlow-style)."""
+        theta_t = {k: torch.from_numpy(np.array(v, copy=True)) for k, v in theta.items()}
+        aug1, aug2 = augment.apply_to_pair(img1, img2, theta_t)
+        s12, s21 = self.model(aug1, aug2)
+        h, w = img1.shape[-2:]
+        with torch.no_grad():
+            target = resize_flow(augment.apply_to_flow(flow_12.detach(), theta_t), size)
+            valid = resize_image(augment.valid_mask(theta_t, h, w), size)
+            student_o12, _ = self.objective.occlusion(resize_flow(s12[0].detach(), size),
+                                                      resize_flow(s21[0].detach(), size))
+            theta_small = theta_at_size(theta_t, *size)
+            teacher_o12_t = augment.apply_to_map(o12t, theta_small)
+        if self.loss_cfg.ss_mask == "ddflow":
+            maps["occ_ss"] = to_wire((student_o12 - teacher_o12_t).clamp(0.0, 1.0))
+        return dict(student_flow=resize_flow(s12[0], size), ss_target=target, ss_valid=valid,
+                    theta_small=theta_small)
+
+    # -- phase 2 -----------------------------------------------------------------------------
+    def learn(self, teacher_maps: Arrays, plan: StepPlan) -> dict[str, float]:
+        if self._pending is None:
+            raise RuntimeError("learn() called before teach()")
+        p, self._pending = self._pending, None
+        teacher_fw = from_wire(teacher_maps["occ_fw"], self.device)
+        teacher_bw = from_wire(teacher_maps["occ_bw"], self.device)
+        loss_ph, loss_sm = self.objective.photometric_and_smoothness(
+            p["img1"], p["img2"], p["flows_12"], p["flows_21"], 1.0 - teacher_fw, 1.0 - teacher_bw)
+        loss = loss_ph + self.loss_cfg.smooth_weight * loss_sm
+        loss_ss = torch.zeros(())
+        if plan.lambda2 > 0:
+            if self.loss_cfg.ss_mask == "ddflow":
+                ss_mask = from_wire(teacher_maps["occ_ss"], self.device)
+            else:  # ARFlow: the teacher's transformed non-occlusion
+                ss_mask = 1.0 - augment.apply_to_map(teacher_fw, p["theta_small"])
+            loss_ss = losses.self_supervision_loss(p["student_flow"], p["ss_target"], ss_mask * p["ss_valid"])
+            loss = loss + plan.lambda2 * loss_ss
+        for group in self.optimizer.param_groups:
+            group["lr"] = plan.lr
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.optim_cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.optim_cfg.grad_clip)
+        self.optimizer.step()
+        own = p["own_fw"]
+        return {
+            "loss": float(loss.detach()),
+            "loss_ph": float(loss_ph.detach()),
+            "loss_sm": float(loss_sm.detach()),
+            "loss_ss": float(loss_ss.detach()),
+            "occluded": float((own > 0.5).float().mean()),
+            "filtered": float((own > plan.R).float().mean()) if plan.R < 1.0 else 0.0,
+            "disagreement": float(np.abs(p["own_fw_t"].astype(np.float32)
+                                         - np.asarray(teacher_maps["occ_fw"], np.float32)).mean()),
+        }
+
+    # -- checkpoints -------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])

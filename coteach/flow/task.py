@@ -1,0 +1,81 @@
+"""The optical-flow task plugged into the co-teaching runtime (see coteach/runtime/task.py).
+
+Config sections owned by this task: ``model``, ``loss``, ``data``, ``augment``, ``optim``.
+Wire format: batch ``img1``/``img2`` uint8 ``[B,H,W,3]``; theta as drawn by
+:func:`coteach.flow.augment.draw_theta`; teaching maps as described in :mod:`coteach.flow.peer`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from coteach.flow import augment
+from coteach.flow.augment import AugmentConfig
+from coteach.flow.dataset import DataConfig, TrainingPairs
+from coteach.flow.model import ModelConfig
+from coteach.flow.objective import LossConfig
+from coteach.flow.peer import FlowPeer, OptimConfig
+from coteach.runtime.config import ConfigError
+from coteach.runtime.run_config import RunConfig
+from coteach.runtime.schedule import StepPlan
+from coteach.runtime.task import Arrays, ArraySpec
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+
+    def check_with_run(self, run: RunConfig) -> None:
+        multiple = 2 ** len(self.model.channels)
+        h, w = self.data.size
+        if h % multiple or w % multiple:
+            raise ConfigError(
+                f"data.synthetic.height/width: {h}x{w} must be multiples of {multiple} for a model with "
+                f"{len(self.model.channels)} levels (model.channels)")
+
+
+class FlowTask:
+    """Unsupervised optical flow: AMFlow peers co-teaching with occlusion maps."""
+
+    name = "flow"
+
+    def __init__(self, cfg: FlowConfig, run: RunConfig):
+        self.cfg = cfg
+        self.run = run
+        self.pairs = TrainingPairs(cfg.data)
+
+    # -- data (coordinator side) ---------------------------------------------------------------
+    def dataset_size(self) -> int:
+        return len(self.pairs)
+
+    def make_batch(self, indices: list[int], rng: np.random.Generator) -> Arrays:
+        samples = [self.pairs.training_pair(i, rng) for i in indices]
+        return {"img1": np.stack([s[0] for s in samples]), "img2": np.stack([s[1] for s in samples])}
+
+    def batch_spec(self, batch_size: int) -> dict[str, ArraySpec]:
+        shape = (batch_size, *self.cfg.data.size, 3)
+        return {"img1": ArraySpec("uint8", shape), "img2": ArraySpec("uint8", shape)}
+
+    def draw_theta(self, rng: np.random.Generator, batch_size: int) -> Arrays:
+        return augment.draw_theta(rng, batch_size, *self.cfg.data.size, self.cfg.augment)
+
+    def theta_spec(self, batch_size: int) -> dict[str, ArraySpec]:
+        return {k: ArraySpec(d, tuple(s)) for k, (d, s) in augment.theta_spec(batch_size, self.cfg.augment).items()}
+
+    def exchange_spec(self, batch_size: int, plan: StepPlan) -> dict[str, ArraySpec]:
+        h, w = self.cfg.data.size
+        h, w = max(1, round(h * self.cfg.loss.scale)), max(1, round(w * self.cfg.loss.scale))
+        spec = ArraySpec("float16", (batch_size, 1, h, w))
+        names = ["occ_fw", "occ_bw"]
+        if plan.lambda2 > 0 and self.cfg.loss.ss_mask == "ddflow":
+            names.append("occ_ss")
+        return {n: spec for n in names}
+
+    # -- peers ---------------------------------------------------------------------------------
+    def make_peer(self, rank: int, seed: int, device: str = "cpu") -> FlowPeer:
+        return FlowPeer(self.cfg.model, self.cfg.loss, self.cfg.augment, self.cfg.optim, seed, device)

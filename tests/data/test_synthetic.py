@@ -1,0 +1,67 @@
+"""The synthetic layered dataset: determinism, ground-truth consistency, plausible occlusion."""
+import numpy as np
+import pytest
+import torch
+
+from coteach.data.synthetic import SyntheticConfig, make_sample
+from coteach.flow.warping import warp
+from coteach.runtime.config import ConfigError, from_mapping
+
+CFG = SyntheticConfig(height=48, width=64, seed=5)
+
+
+def _t(img: np.ndarray) -> torch.Tensor:
+    t = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None]
+    return t.float() / 255.0 if img.dtype == np.uint8 else t
+
+
+def test_shapes_dtypes_and_determinism():
+    a, b = make_sample(CFG, 3), make_sample(CFG, 3)
+    assert a.img1.shape == a.img2.shape == (48, 64, 3) and a.img1.dtype == np.uint8
+    assert a.flow.shape == a.flow_backward.shape == (48, 64, 2) and a.flow.dtype == np.float32
+    assert a.occlusion.shape == (48, 64) and a.occlusion.dtype == bool
+    for key in ("img1", "img2", "flow", "occlusion", "flow_backward", "occlusion_backward"):
+        assert np.array_equal(getattr(a, key), getattr(b, key)), key
+    other_index = make_sample(CFG, 4)
+    other_seed = make_sample(SyntheticConfig(height=48, width=64, seed=6), 3)
+    assert not np.array_equal(a.img1, other_index.img1)
+    assert not np.array_equal(a.img1, other_seed.img1)
+    assert not np.array_equal(a.flow, other_index.flow)
+
+
+@pytest.mark.parametrize("index", [0, 1, 2])
+def test_gt_flow_reconstructs_frame1_on_visible_pixels(index):
+    s = make_sample(CFG, index)
+    i1, i2 = _t(s.img1), _t(s.img2)
+    vis = torch.from_numpy(~s.occlusion)[None, None]
+    flow = _t(s.flow)
+    error = lambda f: float((warp(i2, f) - i1).abs().mean(1, keepdim=True)[vis].mean())  # noqa: E731
+    err = error(flow)
+    assert err < 0.01
+    assert err < 0.2 * error(torch.zeros_like(flow))
+    # the GT flow is a local minimum of the warp error (no half-pixel convention slip)
+    for du, dv in ((0.5, 0.0), (-0.5, 0.0), (0.0, 0.5), (0.0, -0.5)):
+        assert err < error(flow + torch.tensor([du, dv]).view(1, 2, 1, 1))
+    # and backwards: F21 reconstructs frame 2 from frame 1 where frame 2 is visible in frame 1
+    vis_b = torch.from_numpy(~s.occlusion_backward)[None, None]
+    err_b = (warp(i1, _t(s.flow_backward)) - i2).abs().mean(1, keepdim=True)[vis_b].mean()
+    assert float(err_b) < 0.01
+
+
+def test_occlusion_share_and_motion_are_plausible():
+    shares = []
+    for index in range(4):
+        s = make_sample(CFG, index)
+        shares.append(s.occlusion.mean())
+        assert np.abs(s.flow).max() <= CFG.max_translation * 2.5 + CFG.background_motion
+        assert s.flow.std() > 0.3                      # things do move, and not all alike
+    assert 0.005 < np.mean(shares) < 0.4
+    no_layers = make_sample(SyntheticConfig(height=48, width=64, layers=0, background_motion=0.0), 0)
+    assert not no_layers.occlusion.any() and np.abs(no_layers.flow).max() < 1e-4
+
+
+def test_config_is_validated():
+    with pytest.raises(ConfigError, match="scale_range"):
+        from_mapping(SyntheticConfig, {"scale_range": [1.2, 0.8]})
+    with pytest.raises(ConfigError, match="height"):
+        from_mapping(SyntheticConfig, {"height": 2})
