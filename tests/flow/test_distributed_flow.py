@@ -1,0 +1,78 @@
+"""The flow task through the distributed runtime equals the in-process runtime step for step."""
+from __future__ import annotations
+
+import hashlib
+import threading
+
+import pytest
+
+from coteach.runtime.coordinator import Coordinator
+from coteach.runtime.metrics import read_metrics
+from coteach.runtime.peer_process import PeerOptions, PeerProcess
+from launcher.worker import build_from_config_text
+from tests.flow.flow_helpers import tiny_flow_config
+from tests.runtime.test_distributed import losses, run_distributed, run_local
+
+
+@pytest.mark.parametrize("peers, topology", [(2, "pair"), (3, "ring")])
+def test_flow_distributed_equals_local_for_30_steps(tmp_path, peers, topology):
+    cfg = tiny_flow_config(peers=peers, topology=topology, kind="distributed")
+    assert cfg.run.schedule.total_steps == 30
+    run_distributed(cfg, tmp_path / "dist")
+    dist = read_metrics(tmp_path / "dist" / "metrics.jsonl")
+    local = run_local(cfg, tmp_path / "local")
+    assert len(dist) == len(local) == 30 * peers
+    assert any(r["lambda2"] > 0 for r in dist) and any(r["R"] < 1 for r in dist)
+    for a, b in zip(dist, local):
+        assert (a["step"], a["peer"]) == (b["step"], b["peer"])
+        for key in ("loss", "loss_ph", "loss_sm", "loss_ss"):
+            assert a[key] == b[key], (a["step"], a["peer"], key, a[key], b[key])
+
+
+def test_every_peer_receives_byte_identical_batches_and_theta(tmp_path):
+    cfg = tiny_flow_config(peers=3, topology="mean", kind="distributed", runtime__pin_cores=False)
+    seen: dict[int, list[str]] = {}
+
+    def spying_build(text):
+        task, run = build_from_config_text(text)
+        make_peer = task.make_peer
+
+        def make(rank, seed, device="cpu"):
+            peer = make_peer(rank, seed, device)
+            teach = peer.teach
+
+            def spy(batch, theta, plan):
+                digest = hashlib.sha256()
+                for part in (batch, theta):
+                    for name in sorted(part):
+                        digest.update(name.encode() + part[name].tobytes())
+                seen.setdefault(rank, []).append(digest.hexdigest())
+                return teach(batch, theta, plan)
+
+            peer.teach = spy
+            return peer
+
+        task.make_peer = make
+        return task, run
+
+    task = cfg.entry.build(cfg.task_config, cfg.run)
+    endpoint = f"ipc://{tmp_path}/c"
+    coord = Coordinator(task, cfg.run, tmp_path, run_id="r", config_text=cfg.yaml_text(), bind=endpoint)
+    threads = []
+    for rank in range(3):
+        opts = PeerOptions(connect=endpoint, run_dir=tmp_path, task_name="flow", rank_hint=rank,
+                           heartbeat_ivl_s=0.2, heartbeat_timeout_s=3.0)
+        proc = PeerProcess(opts, spying_build)
+        t = threading.Thread(target=lambda p=proc: (p.join(), p.serve()), daemon=True)
+        t.start()
+        threads.append(t)
+    try:
+        coord.train(steps=8)
+    finally:
+        coord.close()
+    for t in threads:
+        t.join(timeout=10)
+    assert sorted(seen) == [0, 1, 2]
+    assert len(seen[0]) == 8
+    assert seen[0] == seen[1] == seen[2]
+    assert len(set(seen[0])) == 8  # and every step's inputs differ
