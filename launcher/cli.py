@@ -44,6 +44,28 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_arguments(worker)
     worker.set_defaults(func=run_worker)
+
+    coord = sub.add_parser("coordinator", help="run the coordinator alone; peers join from other hosts",
+                           description="Run the coordinator without starting peers: on each host, "
+                                       "`coteach worker --connect tcp://HOST:PORT` joins it.")
+    _add_config_args(coord)
+    coord.add_argument("--bind", required=True, metavar="tcp://ADDR:PORT",
+                       help="where to listen, e.g. tcp://0.0.0.0:5555 (reachable by every worker host)")
+    coord.add_argument("--steps", type=int, help="stop after this many steps (checkpoint at the end)")
+    coord.add_argument("--run-dir", help="run folder (default runs/<config>-<time>)")
+    coord.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR")
+    coord.set_defaults(func=_cmd_coordinator)
+
+    keys = sub.add_parser("keys", help="CURVE keys for runs across hosts",
+                          description="CURVE key pairs and the allow-list (runtime.curve, runtime.keys_dir).")
+    keys_sub = keys.add_subparsers(dest="keys_command", required=True)
+    generate = keys_sub.add_parser("generate", help="make a key folder for a coordinator and N peers",
+                                   description="Write coordinator.key(_secret), peer{i}.key(_secret) and "
+                                               "the allow-list allowed/peer{i}.key into a new 0700 folder.")
+    generate.add_argument("dir", metavar="DIR", help="new (or empty) folder for the keys")
+    generate.add_argument("--peers", type=int, default=2, help="number of peer key pairs (default 2)")
+    generate.add_argument("--force", action="store_true", help="replace the keys of an existing key folder")
+    generate.set_defaults(func=_cmd_keys_generate)
     return parser
 
 
@@ -51,6 +73,24 @@ def _cmd_launch(args: argparse.Namespace) -> int:
     from launcher.launch import launch
 
     return launch(args)
+
+
+def _cmd_coordinator(args: argparse.Namespace) -> int:
+    from launcher.launch import coordinate
+
+    return coordinate(args)
+
+
+def _cmd_keys_generate(args: argparse.Namespace) -> int:
+    from coteach.runtime.security import generate_keys
+
+    root = generate_keys(args.dir, args.peers, force=args.force)
+    print(f"coteach: CURVE keys for a coordinator and {args.peers} peers in {root} (keep it private)\n"
+          f"  coordinator host: {root}/coordinator.key_secret and {root}/allowed/ "
+          f"(run with --set runtime.curve=true --set runtime.keys_dir={root})\n"
+          f"  worker host of rank i: {root}/coordinator.key and {root}/peer<i>.key_secret "
+          f"(run `coteach worker --keys DIR --rank i ...`)", flush=True)
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:

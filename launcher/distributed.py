@@ -1,12 +1,20 @@
 """The distributed runtime as ``coteach launch`` starts it on one host: the coordinator in this
-process, one supervised peer process per network, over ipc (a 0700 folder) or tcp loopback."""
+process, one supervised peer process per network, over ipc (a 0700 folder) or tcp loopback; or, for
+``coteach coordinator``, the coordinator alone, waiting for ``coteach worker --connect`` peers from
+other hosts. With ``runtime.curve`` the coordinator is a CURVE server that admits only the keys
+allow-listed in ``runtime.keys_dir`` (see coteach/runtime/security.py)."""
 from __future__ import annotations
 
 import shutil
 import sys
+import time
 from pathlib import Path
 
+import zmq
+from zmq.utils.monitor import recv_monitor_message
+
 from coteach.config import Config
+from coteach.runtime.config import ConfigError
 from coteach.runtime.coordinator import Coordinator, RunFailed
 from coteach.runtime.local import RunObserver, RunResult
 from coteach.runtime.run_dir import RunInfo
@@ -17,36 +25,123 @@ from coteach.runtime.task import Task
 
 def worker_command(connect: str, rank: int, run_dir: Path, task: str, cfg: Config) -> list[str]:
     rt = cfg.run.runtime
-    return [sys.executable, "-m", "launcher.worker", "--connect", connect, "--rank", str(rank),
-            "--run-dir", str(run_dir), "--task", task,
-            "--join-timeout", str(rt.join_timeout_s), "--heartbeat-ivl", str(rt.heartbeat_ivl_s),
-            "--heartbeat-timeout", str(rt.heartbeat_timeout_s)]
+    cmd = [sys.executable, "-m", "launcher.worker", "--connect", connect, "--rank", str(rank),
+           "--run-dir", str(run_dir), "--task", task,
+           "--join-timeout", str(rt.join_timeout_s), "--heartbeat-ivl", str(rt.heartbeat_ivl_s),
+           "--heartbeat-timeout", str(rt.heartbeat_timeout_s)]
+    if rt.curve:
+        cmd += ["--keys", str(Path(rt.keys_dir or "").resolve())]
+    return cmd
+
+
+class _Connections:
+    """The coordinator socket's open connections (a socket monitor), to close only once remote peers
+    have gone: closing a TCP socket with unread input sends a reset, and a reset makes the other
+    host drop what it has not read yet, which can be the STOP it was just sent."""
+
+    def __init__(self, sock: zmq.Socket):
+        self.sock = sock
+        self.mon = sock.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED)
+        self.open: set[int] = set()
+
+    def _drain(self, timeout_ms: int) -> None:
+        while self.mon.poll(timeout_ms):
+            event = recv_monitor_message(self.mon)
+            if event["event"] == zmq.EVENT_ACCEPTED:
+                self.open.add(event["value"])
+            elif event["event"] == zmq.EVENT_DISCONNECTED:
+                self.open.discard(event["value"])
+            timeout_ms = 0
+
+    def wait_closed(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        self._drain(0)
+        while self.open and time.monotonic() < deadline:
+            self._drain(50)
+
+    def close(self) -> None:
+        try:
+            self.sock.disable_monitor()
+        except zmq.ZMQError:
+            pass
+        self.mon.close(0)
+
+
+def _public(endpoint: str) -> str:
+    """The address to give workers for a bound endpoint (a wildcard host becomes THIS_HOST)."""
+    for wildcard in ("tcp://0.0.0.0:", "tcp://*:", "tcp://[::]:"):
+        if endpoint.startswith(wildcard):
+            return "tcp://THIS_HOST:" + endpoint[len(wildcard):]
+    return endpoint
 
 
 def launch_distributed(cfg: Config, task: Task, run_dir: Path, info: RunInfo, *, steps: int | None,
-                       resume: bool, observer: RunObserver) -> RunResult:
+                       resume: bool, observer: RunObserver, local_peers: bool = True,
+                       bind: str | None = None) -> RunResult:
+    """Run the coordinator here; with ``local_peers`` also start and supervise the peers.
+
+    ``bind`` (default ``runtime.bind``, else a private ipc socket or a free loopback port) is where
+    the coordinator listens; without local peers it must be reachable by the worker hosts.
+    """
     rt = cfg.run.runtime
+    bind = bind or rt.bind
     ipc_dir = None
-    if rt.bind:
-        bind = rt.bind
-    elif rt.transport == "ipc":
-        ipc_dir = private_ipc_dir()
-        bind = f"ipc://{ipc_dir}/coordinator"
-    else:
-        bind = f"tcp://127.0.0.1:{free_tcp_port()}"
-    coordinator = Coordinator(task, cfg.run, run_dir, run_id=info.run_id, config_text=cfg.yaml_text(),
-                              bind=bind, observer=observer, telemetry_bind=rt.telemetry_bind)
-    connect = connect_address(coordinator.endpoint)
-    supervisor = LocalSupervisor(rt.peers, lambda r: worker_command(connect, r, run_dir.resolve(), cfg.task, cfg),
-                                 log_dir=str(run_dir / "logs"))
-    coordinator.supervisor = supervisor
-    observer.on_event(f"coordinator at {coordinator.endpoint}; starting {rt.peers} peers (logs in {run_dir / 'logs'})")
+    if not bind:
+        if not local_peers:
+            raise ConfigError("a coordinator without local peers needs an address the workers can "
+                              "reach (--bind tcp://0.0.0.0:PORT or runtime.bind)")
+        if rt.transport == "ipc":
+            ipc_dir = private_ipc_dir()
+            bind = f"ipc://{ipc_dir}/coordinator"
+        else:
+            bind = f"tcp://127.0.0.1:{free_tcp_port()}"
+
+    ctx = auth = curve = key_ranks = None
+    if rt.curve:  # load every key before anything starts: a missing file is a clear error
+        from coteach.runtime.security import load_allowlist, load_server_keys, start_authenticator
+
+        curve = load_server_keys(rt.keys_dir or "")
+        key_ranks = load_allowlist(rt.keys_dir or "").for_peers(rt.peers)
+        ctx = zmq.Context()
+        auth = start_authenticator(ctx, key_ranks, on_deny=observer.on_event)  # before the bind
+    supervisor = coordinator = connections = None
     try:
-        supervisor.start()
+        try:
+            coordinator = Coordinator(task, cfg.run, run_dir, run_id=info.run_id, config_text=cfg.yaml_text(),
+                                      bind=bind, observer=observer, telemetry_bind=rt.telemetry_bind,
+                                      curve=curve, key_ranks=key_ranks, ctx=ctx)
+        except zmq.ZMQError as exc:
+            raise ConfigError(f"cannot listen at {bind}: {exc.strerror}") from None
+        if not local_peers:
+            connections = _Connections(coordinator.sock)
+        security = f"CURVE, {len(key_ranks)} allow-listed keys" if key_ranks is not None else "no CURVE"
+        if local_peers:
+            connect = connect_address(coordinator.endpoint)
+            supervisor = LocalSupervisor(
+                rt.peers, lambda r: worker_command(connect, r, run_dir.resolve(), cfg.task, cfg),
+                log_dir=str(run_dir / "logs"))
+            coordinator.supervisor = supervisor
+            observer.on_event(f"coordinator at {coordinator.endpoint} ({security}); starting {rt.peers} "
+                              f"peers (logs in {run_dir / 'logs'})")
+            supervisor.start()
+        else:
+            keys = " --keys KEYS_DIR --rank RANK" if rt.curve else " --rank RANK"
+            observer.on_event(f"coordinator listening at {coordinator.endpoint} ({security}); waiting "
+                              f"{rt.join_timeout_s:.0f} s for {rt.peers} peers: on each host run "
+                              f"`coteach worker --connect {_public(coordinator.endpoint)} --task {cfg.task}{keys}`")
         return coordinator.train(steps=steps, resume=resume)
     finally:
-        supervisor.shutdown()
-        coordinator.close()
+        if supervisor is not None:
+            supervisor.shutdown()
+        if connections is not None:  # remote peers exit on STOP: close after they did
+            connections.wait_closed(timeout_s=5.0)
+            connections.close()
+        if coordinator is not None:
+            coordinator.close()
+        if auth is not None:
+            auth.stop()
+        if ctx is not None:
+            ctx.destroy(linger=0)  # also closes a socket left open by a failed bind
         if ipc_dir is not None:
             shutil.rmtree(ipc_dir, ignore_errors=True)
 

@@ -1,4 +1,5 @@
-"""``coteach launch``: resolve the config, open the run folder, run the chosen runtime, summarise."""
+"""``coteach launch`` and ``coteach coordinator``: resolve the config, open the run folder, run the chosen
+runtime (the coordinator alone for ``coordinator``), summarise."""
 from __future__ import annotations
 
 import argparse
@@ -9,8 +10,8 @@ from typing import Sequence
 
 from coteach.config import Config, load_config
 from coteach.runtime.config import ConfigError
-from coteach.runtime.local import LocalRuntime, RunObserver
-from coteach.runtime.run_dir import create_run_dir, default_run_dir, open_run_dir
+from coteach.runtime.local import LocalRuntime, RunObserver, RunResult
+from coteach.runtime.run_dir import RunInfo, create_run_dir, default_run_dir, open_run_dir
 from coteach.runtime.schedule import StepPlan
 
 
@@ -57,18 +58,45 @@ def resolve_config(args: argparse.Namespace) -> tuple[Config, Path, bool]:
                 f"{cfg.config_hash()} != {info.config_hash}); only runtime placement may change on resume")
         return cfg, Path(args.resume), True
     if not args.config:
-        raise ConfigError("launch: --config is required (e.g. --config configs/demo.yaml) unless --resume is given")
+        raise ConfigError(f"{getattr(args, 'command', None) or 'launch'}: --config is required "
+                          f"(e.g. --config configs/demo.yaml) unless --resume is given")
     cfg = load_config(args.config, overrides)
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(args.config)
     return cfg, run_dir, False
 
 
-def launch(args: argparse.Namespace) -> int:
+def open_run(args: argparse.Namespace) -> tuple[Config, Path, bool, RunInfo]:
+    """Resolve the config and create (or, with --resume, open) the run folder."""
     cfg, run_dir, resume = resolve_config(args)
+    rt = cfg.run.runtime
+    if rt.curve and (rt.kind == "distributed" or getattr(args, "command", None) == "coordinator"):
+        from coteach.runtime.security import load_allowlist, load_server_keys
+
+        load_server_keys(rt.keys_dir or "")  # a missing key is an error before the run folder exists
+        load_allowlist(rt.keys_dir or "").for_peers(rt.peers)
     if not resume:
         info = create_run_dir(run_dir, cfg.yaml_text(), cfg.task, cfg.config_hash())
     else:
         info, _ = open_run_dir(run_dir)
+    return cfg, run_dir, resume, info
+
+
+def report(result: RunResult, run_dir: Path, resume_cmd: str) -> int:
+    """The summary lines of a finished (or interrupted) run; its exit status."""
+    print(f"coteach: {'interrupted' if result.interrupted else 'done'} after {result.steps_done} steps "
+          f"in {result.wall_s:.1f} s; metrics {run_dir / 'metrics.jsonl'}", flush=True)
+    for r in result.final:
+        print(f"  peer {r['peer']}: loss {r['loss']:.4f}", flush=True)
+    if result.checkpoint is not None:
+        print(f"  checkpoint: {result.checkpoint}", flush=True)
+    if result.interrupted:
+        print(f"  resume with: {resume_cmd}", flush=True)
+        return 130
+    return 0
+
+
+def launch(args: argparse.Namespace) -> int:
+    cfg, run_dir, resume, info = open_run(args)
     rt = cfg.run.runtime
     print(f"coteach: run folder {run_dir} (run {info.run_id}, task {cfg.task}, runtime {rt.kind}, "
           f"{rt.peers} peers, topology {rt.topology})", flush=True)
@@ -82,13 +110,18 @@ def launch(args: argparse.Namespace) -> int:
         from launcher.distributed import launch_distributed
 
         result = launch_distributed(cfg, task, run_dir, info, steps=args.steps, resume=resume, observer=observer)
-    print(f"coteach: {'interrupted' if result.interrupted else 'done'} after {result.steps_done} steps "
-          f"in {result.wall_s:.1f} s; metrics {run_dir / 'metrics.jsonl'}", flush=True)
-    for r in result.final:
-        print(f"  peer {r['peer']}: loss {r['loss']:.4f}", flush=True)
-    if result.checkpoint is not None:
-        print(f"  checkpoint: {result.checkpoint}", flush=True)
-    if result.interrupted:
-        print(f"  resume with: coteach launch --resume {run_dir}", flush=True)
-        return 130
-    return 0
+    return report(result, run_dir, f"coteach launch --resume {run_dir}")
+
+
+def coordinate(args: argparse.Namespace) -> int:
+    """``coteach coordinator``: the coordinator alone; peers join with ``coteach worker --connect``."""
+    from launcher.distributed import launch_distributed
+
+    cfg, run_dir, resume, info = open_run(args)
+    rt = cfg.run.runtime
+    print(f"coteach: run folder {run_dir} (run {info.run_id}, task {cfg.task}, coordinator only, "
+          f"{rt.peers} peers, topology {rt.topology}, CURVE {'on' if rt.curve else 'off'})", flush=True)
+    task = cfg.entry.build(cfg.task_config, cfg.run)
+    result = launch_distributed(cfg, task, run_dir, info, steps=args.steps, resume=resume,
+                                observer=PlainLog(), local_peers=False, bind=args.bind)
+    return report(result, run_dir, f"coteach coordinator --resume {run_dir} --bind {args.bind}")

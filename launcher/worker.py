@@ -45,9 +45,15 @@ def worker(args: argparse.Namespace) -> int:
 
 
 def main() -> None:
+    from coteach.runtime.config import ConfigError
+
     parser = argparse.ArgumentParser(prog="coteach worker", description=__doc__)
     add_arguments(parser)
-    sys.exit(worker(parser.parse_args()))
+    try:
+        sys.exit(worker(parser.parse_args()))
+    except ConfigError as exc:  # e.g. a missing key file: one line, as from `coteach worker`
+        print(f"coteach worker: error: {exc}", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

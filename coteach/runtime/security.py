@@ -227,9 +227,10 @@ class _Gate:
         self.denied += 1
         if self.denied <= 5:
             text = f"refused a CURVE client whose key is not in the allow-list ({key[:8]!r}...)"
-            _LOG.warning(text)
             if self.on_deny is not None:
                 self.on_deny(text)
+            else:
+                _LOG.warning(text)
         return False
 
 
