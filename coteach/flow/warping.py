@@ -4,13 +4,15 @@
 is the centre of the first pixel and ``W - 1`` the centre of the last one, so flows are in pixels of
 the tensor they are applied to. Flow channel 0 is x (u, to the right), channel 1 is y (v, down).
 
-This is the one place the occlusion, loss and augmentation modules get their warp from, so that the
-network's ops module and these modules can be reconciled behind a single signature.
+The warp itself lives in :mod:`coteach.flow.ops` (exact at integer displacements, shared by the network
+and the losses); this module re-exports it with the coordinate helpers used by the augmentation.
 """
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+
+from coteach.flow.ops import warp  # noqa: F401  (re-exported)
 
 
 def pixel_grid(height: int, width: int, *, device=None, dtype=torch.float32) -> torch.Tensor:
@@ -32,22 +34,3 @@ def sample(img: torch.Tensor, coords: torch.Tensor, padding_mode: str = "border"
     _, _, h, w = img.shape
     grid = normalise_coords(coords, h, w)
     return F.grid_sample(img, grid, mode=mode, padding_mode=padding_mode, align_corners=True)
-
-
-def warp(img: torch.Tensor, flow: torch.Tensor, padding_mode: str = "border") -> torch.Tensor:
-    """Backward warp: ``out(p) = img(p + flow(p))``.
-
-    img ``[B, C, H, W]``, flow ``[B, 2, H, W]`` in pixels (u, v) -> ``[B, C, H, W]``.
-    """
-    b, _, h, w = img.shape
-    if flow.shape[0] != b or flow.shape[1] != 2 or flow.shape[2:] != img.shape[2:]:
-        raise ValueError(f"warp: flow {tuple(flow.shape)} does not match image {tuple(img.shape)}")
-    # Normalised grid = normalised base grid + flow * scale, built in one expression.
-    sx = 2.0 / max(w - 1, 1)
-    sy = 2.0 / max(h - 1, 1)
-    gx = torch.arange(w, device=flow.device, dtype=flow.dtype) * sx - 1.0
-    gy = torch.arange(h, device=flow.device, dtype=flow.dtype) * sy - 1.0
-    grid = torch.stack(
-        [flow[:, 0] * sx + gx.view(1, 1, w), flow[:, 1] * sy + gy.view(1, h, 1)], dim=-1
-    )
-    return F.grid_sample(img, grid, mode="bilinear", padding_mode=padding_mode, align_corners=True)

@@ -1,0 +1,398 @@
+"""AMFlow: ARFlow's PWC-Lite with the flow modulation (FMM) and cost modulation (CMM) modules.
+
+Data flow for one direction (DESIGN section 3), pyramid level ``l`` = stride ``2**l``::
+
+    img1, img2 [B,3,H,W] --FeaturePyramid (once per image)--> x^l [B,channels[l-1],H/2^l,W/2^l]
+
+    for l = L (coarsest) .. output_level:
+        F_up  = 0                                   at the coarsest level
+              = upsample_flow(F^{l+1}) (x2 values)   otherwise
+        F_up  = FMM_l(F_up, x1^l, I1^l, I2^l)       if fmm, below the coarsest level
+        C     = LeakyReLU(correlation(x1^l, warp(x2^l, F_up), corr_radius))     [B,81,h,w]
+        C     = CMM_l(C)                            if cmm
+        feat, dF = FlowDecoder(cat(C, Reduce_l(x1^l), F_up))                     (shared by levels)
+        F^l   = F_up + dF
+        F^l   = F^l + ContextNetwork(cat(feat, F^l))                           if context (shared)
+
+The two directions (1->2 and 2->1) run as one batch of ``2B`` through the decoder; each pyramid is
+computed once. Outputs are listed finest first: index 0 is the output-level flow upsampled to the
+input size (values scaled accordingly, so ``x4`` for the default 1/4 output level), then the
+coarser levels' flows ``F^{output_level+1} .. F^L`` (1/8 .. 1/64 by default), each in pixels of its
+own level; the default model returns 5 flows.
+
+Decisions where DESIGN/the paper leave a choice:
+
+- the decoder and the context network are shared by all levels (PWC-Lite); the FMM and the CMM are
+  per level (``fmm["3"]`` is level 3's), since they are small (~24 k and ~20 k parameters) and what
+  they correct differs with scale;
+- the CMM filters the activated cost volume (after LeakyReLU), i.e. exactly what the decoder sees;
+- the FMM's self-correlation goes through the same LeakyReLU as the cost volume; its hidden convs
+  are 2 x (3x3, 32 channels, LeakyReLU), then the zero-initialised 3x3 head to D.
+
+Memory layout: the network runs channels-last internally (oneDNN convolutions ~1.3x faster on one
+core, the CMM gather and ``grid_sample`` too); the returned flows are plain NCHW-contiguous tensors.
+
+Initialisation: PyTorch's defaults for every convolution (ARFlow's ``init_weights`` never runs, so
+ARFlow effectively uses them too), except the modulation modules, which start as the identity:
+the FMM's last conv is zero (``D = 0``), the CMM's offset/mask conv is zero (offsets 0, masks
+``2 * sigmoid(0) = 1``) and its 3x3 weights are the identity kernel (centre 1, others 0). With the
+exact sampling of :mod:`coteach.flow.ops`, a fresh AMFlow computes bit for bit what the plain
+PWC-Lite with the same weights computes.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch import Tensor
+
+from coteach.flow.ops import (
+    area_downsample,
+    correlation,
+    modulated_deformable_filter,
+    resample_flow,
+    upsample_flow,
+    warp,
+)
+from coteach.runtime.config import ConfigError
+
+LEAKY_SLOPE = 0.1
+REDUCED_CHANNELS = 32  # per-level 1x1 conv of x1 (DESIGN: "per-level 1x1 conv of x1 to 32 channels")
+CONTEXT_LAYERS = ((128, 1), (128, 2), (128, 4), (96, 8), (64, 16), (32, 1))  # (channels, dilation)
+
+
+def _meta(lo: int | None, hi: int | None, help: str) -> dict:
+    return {"bounds": (lo, hi), "help": help}
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Shape of an AMFlow. The defaults are ARFlow's PWC-Lite plus FMM and CMM."""
+
+    fmm: bool = dataclasses.field(default=True, metadata={"help": "flow modulation module"})
+    cmm: bool = dataclasses.field(default=True, metadata={"help": "cost modulation module"})
+    channels: tuple[int, ...] = dataclasses.field(
+        default=(16, 32, 64, 96, 128, 192),
+        metadata=_meta(1, 4096, "feature channels per stride-2 level (fewer = fewer levels)"))
+    corr_radius: int = dataclasses.field(
+        default=4, metadata=_meta(1, 16, "correlation search radius ((2r+1)^2 cost channels)"))
+    self_corr_radius: int = dataclasses.field(
+        default=3, metadata=_meta(1, 16, "FMM self-correlation radius"))
+    decoder_channels: tuple[int, ...] = dataclasses.field(
+        default=(128, 128, 96, 64, 32),
+        metadata=_meta(1, 4096, "dense-reduce decoder widths (its last one feeds the context net)"))
+    context: bool = dataclasses.field(default=True, metadata={"help": "dilated context network"})
+    output_level: int = dataclasses.field(
+        default=2, metadata=_meta(1, 16, "finest decoded level (2 = 1/4 resolution)"))
+
+    @property
+    def num_levels(self) -> int:
+        return len(self.channels)
+
+    @property
+    def decoded_levels(self) -> list[int]:
+        """Levels decoded, coarse to fine (``[6, 5, 4, 3, 2]`` by default)."""
+        return list(range(self.num_levels, self.output_level - 1, -1))
+
+    @property
+    def multiple(self) -> int:
+        """Input height and width must be multiples of this (64 by default)."""
+        return 2 ** self.num_levels
+
+    def validate(self) -> None:
+        if len(self.channels) < 2:
+            raise ConfigError(f"channels: need at least 2 levels, got {list(self.channels)}")
+        if not 1 <= self.output_level < len(self.channels):
+            raise ConfigError(
+                f"output_level: {self.output_level} must be in [1, {len(self.channels) - 1}] "
+                f"(below the coarsest of the {len(self.channels)} levels given by channels)")
+        if len(self.decoder_channels) < 2:
+            raise ConfigError(
+                f"decoder_channels: need at least 2 layers, got {list(self.decoder_channels)}")
+        for name in ("channels", "decoder_channels"):
+            bad = [c for c in getattr(self, name) if not isinstance(c, int) or c < 1]
+            if bad:
+                raise ConfigError(f"{name}: expected positive integers, got {bad[0]!r}")
+        for name in ("corr_radius", "self_corr_radius"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
+
+
+# ----------------------------------------------------------------------------------- building blocks
+def channels_last(x: Tensor) -> Tensor:
+    """``x [B, C, H, W]`` with channels-last strides, also for C = 1 (where ``.contiguous(
+    memory_format=torch.channels_last)`` keeps NCHW strides, which then make ``torch.cat`` fall back
+    to NCHW and the following convolutions to their slower NCHW path)."""
+    if x.stride(1) == 1 and x.is_contiguous(memory_format=torch.channels_last):
+        return x
+    out = torch.empty(x.shape, dtype=x.dtype, device=x.device, memory_format=torch.channels_last)
+    return out.copy_(x)
+
+
+def conv(cin: int, cout: int, kernel: int = 3, stride: int = 1, dilation: int = 1,
+         act: bool = True) -> nn.Module:
+    """``kernel x kernel`` conv with 'same' padding (for stride 1), optionally + LeakyReLU(0.1)."""
+    layer = nn.Conv2d(cin, cout, kernel, stride=stride, dilation=dilation,
+                      padding=((kernel - 1) * dilation) // 2)
+    return nn.Sequential(layer, nn.LeakyReLU(LEAKY_SLOPE, inplace=True)) if act else layer
+
+
+class FeaturePyramid(nn.Module):
+    """Stride-2 feature levels: per level a 3x3 conv stride 2 and a 3x3 conv, each + LeakyReLU.
+
+    ``img [B, 3, H, W]`` -> list, finest first, ``[B, channels[l-1], H / 2**l, W / 2**l]`` for
+    ``l = 1 .. len(channels)``.
+    """
+
+    def __init__(self, channels: tuple[int, ...], in_channels: int = 3) -> None:
+        super().__init__()
+        ins = (in_channels,) + tuple(channels[:-1])
+        self.levels = nn.ModuleList(
+            nn.Sequential(conv(cin, cout, stride=2), conv(cout, cout)) for cin, cout in zip(ins, channels)
+        )
+
+    def forward(self, img: Tensor) -> list[Tensor]:
+        out = []
+        x = img
+        for level in self.levels:
+            x = level(x)
+            out.append(x)
+        return out
+
+
+class FlowDecoder(nn.Module):
+    """PWC-Lite's dense-reduce flow estimator, shared by all levels.
+
+    Layer ``i >= 3`` sees the concatenation of the two previous layers' outputs; the flow head sees
+    the last two. ``x [B, in_channels, h, w]`` -> ``(feat [B, widths[-1], h, w], dflow [B, 2, h, w])``.
+    """
+
+    def __init__(self, in_channels: int, widths: tuple[int, ...] = (128, 128, 96, 64, 32)) -> None:
+        super().__init__()
+        layers = []
+        for i, width in enumerate(widths):
+            cin = in_channels if i == 0 else widths[0] if i == 1 else widths[i - 2] + widths[i - 1]
+            layers.append(conv(cin, width))
+        self.layers = nn.ModuleList(layers)
+        self.predict = conv(widths[-2] + widths[-1], 2, act=False)
+        self.out_channels = widths[-1]
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        outs = [self.layers[0](x)]
+        outs.append(self.layers[1](outs[0]))
+        for layer in self.layers[2:]:
+            outs.append(layer(torch.cat([outs[-2], outs[-1]], dim=1)))
+        return outs[-1], self.predict(torch.cat([outs[-2], outs[-1]], dim=1))
+
+
+class ContextNetwork(nn.Module):
+    """Dilated 3x3 convs (dilations 1, 2, 4, 8, 16, 1) refining the flow, shared by all levels.
+
+    ``x [B, in_channels, h, w]`` (decoder features + flow) -> flow residual ``[B, 2, h, w]``.
+    """
+
+    def __init__(self, in_channels: int) -> None:
+        super().__init__()
+        layers = []
+        cin = in_channels
+        for width, dilation in CONTEXT_LAYERS:
+            layers.append(conv(cin, width, dilation=dilation))
+            cin = width
+        layers.append(conv(cin, 2, act=False))
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.layers(x)
+
+
+class FlowModulation(nn.Module):
+    """FMM: moves the upsampled flow by a learned displacement, ``Fhat(p) = Fup(p + D(p))``.
+
+    ``D`` is predicted from the concatenation of
+
+    - the confidence ``M = exp(-mean_c |I1^l - warp(I2^l, Fup)|)`` ``[B, 1, h, w]`` (images
+      area-downsampled to the level), and
+    - the self-correlation ``C_s = LeakyReLU(correlation(x1^l, x1^l, r_s))`` ``[B, (2r_s+1)^2, h, w]``
+
+    by 3x3 convs (``hidden`` widths, LeakyReLU) and a last 3x3 conv to 2 channels (x, y in pixels of
+    the level), zero-initialised so that a fresh FMM is exactly the identity.
+    """
+
+    def __init__(self, self_corr_radius: int = 3, hidden: tuple[int, ...] = (32, 32)) -> None:
+        super().__init__()
+        self.radius = self_corr_radius
+        cin = 1 + (2 * self_corr_radius + 1) ** 2
+        layers = []
+        for width in hidden:
+            layers.append(conv(cin, width))
+            cin = width
+        self.hidden = nn.Sequential(*layers)
+        self.head = nn.Conv2d(cin, 2, 3, padding=1)
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    def displacement(self, flow: Tensor, feat1: Tensor, img1: Tensor, img2: Tensor) -> Tensor:
+        """``D [B, 2, h, w]`` from ``flow [B,2,h,w]``, ``feat1 [B,C,h,w]``, ``img1, img2 [B,3,h,w]``."""
+        confidence = torch.exp(-(img1 - warp(img2, flow)).abs().mean(dim=1, keepdim=True))
+        self_cost = F.leaky_relu(correlation(feat1, feat1, self.radius), LEAKY_SLOPE)
+        x = torch.cat([channels_last(confidence), self_cost], dim=1)
+        return self.head(self.hidden(x))
+
+    def forward(self, flow: Tensor, feat1: Tensor, img1: Tensor, img2: Tensor,
+                displacement: Tensor | None = None) -> Tensor:
+        """Modulated flow ``[B, 2, h, w]``; pass ``displacement`` to use a given ``D`` (tests)."""
+        if displacement is None:
+            displacement = self.displacement(flow, feat1, img1, img2)
+        return resample_flow(flow, displacement)
+
+
+class CostModulation(nn.Module):
+    """CMM, the paper's eq. (3): a modulated deformable 3x3 filter applied to every cost channel.
+
+    ``out(p, f) = sum_k w_k * C(p + p_k + dp_k(p), f) * m_k(p)``: 9 weights ``w_k`` (this level's,
+    shared by all candidates f), offsets ``dp_k`` and masks ``m_k = 2 * sigmoid(.)`` predicted from
+    the cost by a 3x3 conv (output channels: 18 offsets ``(dy, dx)`` per tap, then 9 mask logits).
+
+    Identity at initialisation: the conv is zero (offsets 0, masks ``2 * sigmoid(0) = 1``; the factor
+    2 lets a mask also amplify) and ``w`` is the identity kernel (centre 1, others 0) rather than a
+    random one, so a fresh CMM passes the cost volume through unchanged and training starts from
+    PWC-Lite. The gradient still reaches all 9 weights (through the sampled neighbours) and the
+    centre tap's offset/mask rows; the other taps' rows start moving once their weights do.
+    """
+
+    TAPS = 9
+
+    def __init__(self, cost_channels: int) -> None:
+        super().__init__()
+        weight = torch.zeros(self.TAPS)
+        weight[self.TAPS // 2] = 1.0
+        self.weight = nn.Parameter(weight)
+        self.offset_mask = nn.Conv2d(cost_channels, 3 * self.TAPS, 3, padding=1)
+        nn.init.zeros_(self.offset_mask.weight)
+        nn.init.zeros_(self.offset_mask.bias)
+
+    def forward(self, cost: Tensor) -> Tensor:
+        """``cost [B, C, h, w]`` -> modulated cost ``[B, C, h, w]``."""
+        om = self.offset_mask(cost)
+        offset = om[:, : 2 * self.TAPS]
+        mask = 2.0 * torch.sigmoid(om[:, 2 * self.TAPS:])
+        return modulated_deformable_filter(cost, self.weight, offset, mask)
+
+
+# ------------------------------------------------------------------------------------------- AMFlow
+def _swap_halves(x: Tensor) -> Tensor:
+    """``[2B, ...]`` batch (a, b) -> (b, a)."""
+    half = x.shape[0] // 2
+    return torch.cat([x[half:], x[:half]], dim=0)
+
+
+class AMFlow(nn.Module):
+    """Adaptive-modulation flow network (PWC-Lite + FMM + CMM); see the module docstring."""
+
+    def __init__(self, cfg: ModelConfig | None = None) -> None:
+        super().__init__()
+        cfg = ModelConfig() if cfg is None else cfg
+        cfg.validate()
+        self.cfg = cfg
+        levels = cfg.decoded_levels
+        cost_channels = (2 * cfg.corr_radius + 1) ** 2
+
+        self.features = FeaturePyramid(cfg.channels)
+        # Per decoded level: x1 -> 32 channels (1x1 conv + LeakyReLU). Keys are level numbers.
+        self.reduce = nn.ModuleDict(
+            {str(l): conv(cfg.channels[l - 1], REDUCED_CHANNELS, kernel=1) for l in levels})
+        self.decoder = FlowDecoder(cost_channels + REDUCED_CHANNELS + 2, cfg.decoder_channels)
+        self.context = ContextNetwork(self.decoder.out_channels + 2) if cfg.context else None
+        self.fmm = nn.ModuleDict(
+            {str(l): FlowModulation(cfg.self_corr_radius) for l in levels[1:]}) if cfg.fmm else None
+        self.cmm = nn.ModuleDict(
+            {str(l): CostModulation(cost_channels) for l in levels}) if cfg.cmm else None
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def forward(self, img1: Tensor, img2: Tensor, with_backward: bool = True
+                ) -> tuple[list[Tensor], list[Tensor] | None]:
+        """Flows between ``img1, img2 [B, 3, H, W]`` (floats in [0, 1], H and W multiples of
+        ``cfg.multiple``).
+
+        Returns ``(flows_12, flows_21)``, each a list finest first: ``[0]`` the full-resolution flow
+        ``[B, 2, H, W]`` (output level upsampled), then levels ``output_level + 1 .. L``, each
+        ``[B, 2, H / 2**l, W / 2**l]`` in pixels of its level. ``flows_21`` is None when
+        ``with_backward`` is False.
+        """
+        if img1.dim() != 4 or img1.shape != img2.shape or img1.shape[1] != 3:
+            raise ValueError(f"AMFlow: expected two equal [B,3,H,W] images, got {tuple(img1.shape)} "
+                             f"and {tuple(img2.shape)}")
+        b, _, h, w = img1.shape
+        m = self.cfg.multiple
+        if h % m or w % m:
+            raise ValueError(f"AMFlow: H and W must be multiples of {m}, got {h}x{w} "
+                             f"(pad with coteach.flow.inference.pad_to_multiple)")
+
+        # Channels-last from here on (see the module docstring).
+        imgs = channels_last(torch.cat([img1, img2], dim=0))
+        pyramid = self.features(imgs)  # each image once: [2B, ...]
+        # Images at every FMM level, area-downsampled level by level (exact halvings).
+        images = self._image_pyramid(imgs) if self.fmm is not None else None
+        if with_backward:  # batch = (1->2, 2->1)
+            feats1 = pyramid
+            feats2 = [_swap_halves(x) for x in pyramid]
+            images1 = images
+            images2 = [_swap_halves(x) for x in images] if images is not None else None
+        else:
+            feats1, feats2 = [x[:b] for x in pyramid], [x[b:] for x in pyramid]
+            images1 = [x[:b] for x in images] if images is not None else None
+            images2 = [x[b:] for x in images] if images is not None else None
+
+        flows = self._decode(feats1, feats2, images1, images2)  # coarse to fine
+        # Plain NCHW-contiguous outputs, whatever the internal layout.
+        out = [f.contiguous() for f in [upsample_flow(flows[-1], (h, w))] + flows[-2::-1]]
+        if not with_backward:
+            return out, None
+        return [f[:b] for f in out], [f[b:] for f in out]
+
+    def _image_pyramid(self, imgs: Tensor) -> list[Tensor]:
+        """``imgs`` area-downsampled to levels ``1 .. L - 1`` (list index ``level - 1``)."""
+        out = []
+        x = imgs
+        for _ in range(self.cfg.num_levels - 1):
+            x = area_downsample(x, (x.shape[2] // 2, x.shape[3] // 2))
+            out.append(x)
+        return out
+
+    def _decode(self, feats1: list[Tensor], feats2: list[Tensor], images1: list[Tensor] | None,
+                images2: list[Tensor] | None) -> list[Tensor]:
+        """Coarse-to-fine decoding; returns the flow of every decoded level, coarsest first.
+
+        ``feats*[l - 1]`` and ``images*[l - 1]`` belong to level ``l``; the images are only needed
+        (and only given) with the FMM.
+        """
+        cfg = self.cfg
+        flows: list[Tensor] = []
+        flow: Tensor | None = None
+        for level in cfg.decoded_levels:
+            x1, x2 = feats1[level - 1], feats2[level - 1]
+            if flow is None:  # coarsest level: zero flow, no warp
+                flow = channels_last(x1.new_zeros(x1.shape[0], 2, x1.shape[2], x1.shape[3]))
+                x2_warped = x2
+            else:
+                flow = upsample_flow(flow, (x1.shape[2], x1.shape[3]))
+                if self.fmm is not None:
+                    assert images1 is not None and images2 is not None
+                    flow = self.fmm[str(level)](flow, x1, images1[level - 1], images2[level - 1])
+                # Small, but it decides the layout of the concatenation fed to the decoder.
+                flow = channels_last(flow)
+                x2_warped = warp(x2, flow)
+            cost = F.leaky_relu(correlation(x1, x2_warped, cfg.corr_radius), LEAKY_SLOPE)
+            if self.cmm is not None:
+                cost = self.cmm[str(level)](cost)
+            feat, dflow = self.decoder(torch.cat([cost, self.reduce[str(level)](x1), flow], dim=1))
+            flow = flow + dflow
+            if self.context is not None:
+                flow = flow + self.context(torch.cat([feat, flow], dim=1))
+            flows.append(flow)
+        return flows
