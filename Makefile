@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/coteach launch --config configs/demo.yaml --run-dir runs/demo
+	$(BIN)/coteach launch --config configs/demo.yaml
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests

@@ -3,6 +3,7 @@ no process left behind. (The flow task's equivalence is in tests/flow/test_distr
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -207,3 +208,40 @@ def test_launcher_killed_takes_its_peers_with_it(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_ctrl_c_checkpoints_stops_every_peer_and_resumes(tmp_path):
+    run_dir = tmp_path / "sigint"
+    cmd = [sys.executable, "-m", "launcher.cli", "launch", "--config", str(ROOT / "configs" / "toy.yaml"),
+           "--run-dir", str(run_dir), "--no-live", "--set", "toy.step_sleep_s=0.1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    out = []
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            out.append(line)
+            if line.startswith("step 3/"):
+                break
+        pids = [int(p) for p in subprocess.run(["pgrep", "-f", f"launcher.worker.*{run_dir}"],
+                                               capture_output=True, text=True).stdout.split()]
+        assert len(pids) == 2
+        proc.send_signal(signal.SIGINT)
+        rest, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    text = "".join(out) + rest
+    assert proc.returncode == 130, text
+    assert f"resume with: coteach launch --resume {run_dir}" in text
+    from coteach.runtime.checkpoint import read_latest
+
+    step = read_latest(run_dir).step
+    assert step >= 3
+    time.sleep(0.5)
+    assert_gone(pids)
+    resumed = subprocess.run([sys.executable, "-m", "launcher.cli", "launch", "--resume", str(run_dir),
+                              "--no-live", "--steps", "2"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert resumed.returncode == 0, resumed.stderr
+    recs = read_metrics(run_dir / "metrics.jsonl")
+    assert [r["step"] for r in recs if r["peer"] == 0] == list(range(step + 2))
