@@ -85,6 +85,9 @@ class ModelConfig:
         default=(128, 128, 96, 64, 32),
         metadata=_meta(1, 4096, "dense-reduce decoder widths (its last one feeds the context net)"))
     context: bool = dataclasses.field(default=True, metadata={"help": "dilated context network"})
+    normalize_features: bool = dataclasses.field(
+        default=True, metadata={"help": "centre and L2-normalise features before the cost volume "
+                                         "(UFlow); makes the cost a cosine similarity"})
     output_level: int = dataclasses.field(
         default=2, metadata=_meta(1, 16, "finest decoded level (2 = 1/4 resolution)"))
 
@@ -283,6 +286,24 @@ class CostModulation(nn.Module):
 
 
 # ------------------------------------------------------------------------------------------- AMFlow
+def normalize_pair(f1: Tensor, f2: Tensor, eps: float = 1e-6) -> tuple[Tensor, Tensor]:
+    """UFlow's ``normalize_features`` for one pair of feature maps ``[B, C, h, w]``.
+
+    Subtracts the mean over (C, h, w) of both maps together (per sample), then scales every pixel's
+    feature vector to norm ``sqrt(C)``, so that :func:`correlation` (a mean over channels) is the
+    cosine similarity in [-1, 1]. With PyTorch's default initialisation the raw features are
+    small and mostly a shared positive offset, so the raw cost varies by ~1e-4 across displacements
+    and the decoder cannot read the match from it until the features have grown (hundreds of steps
+    of plateau); the normalised cost is informative from the first step.
+    """
+    mean = 0.5 * (f1.mean(dim=(1, 2, 3), keepdim=True) + f2.mean(dim=(1, 2, 3), keepdim=True))
+    scale = f1.shape[1] ** 0.5
+    a, b = f1 - mean, f2 - mean
+    a = a * (scale / (a.norm(dim=1, keepdim=True) + eps))
+    b = b * (scale / (b.norm(dim=1, keepdim=True) + eps))
+    return channels_last(a), channels_last(b)
+
+
 def _swap_halves(x: Tensor) -> Tensor:
     """``[2B, ...]`` batch (a, b) -> (b, a)."""
     half = x.shape[0] // 2
@@ -376,9 +397,10 @@ class AMFlow(nn.Module):
         flow: Tensor | None = None
         for level in cfg.decoded_levels:
             x1, x2 = feats1[level - 1], feats2[level - 1]
+            c1, c2 = normalize_pair(x1, x2) if cfg.normalize_features else (x1, x2)
             if flow is None:  # coarsest level: zero flow, no warp
                 flow = channels_last(x1.new_zeros(x1.shape[0], 2, x1.shape[2], x1.shape[3]))
-                x2_warped = x2
+                x2_warped = c2
             else:
                 flow = upsample_flow(flow, (x1.shape[2], x1.shape[3]))
                 if self.fmm is not None:
@@ -386,8 +408,8 @@ class AMFlow(nn.Module):
                     flow = self.fmm[str(level)](flow, x1, images1[level - 1], images2[level - 1])
                 # Small, but it decides the layout of the concatenation fed to the decoder.
                 flow = channels_last(flow)
-                x2_warped = warp(x2, flow)
-            cost = F.leaky_relu(correlation(x1, x2_warped, cfg.corr_radius), LEAKY_SLOPE)
+                x2_warped = warp(c2, flow)
+            cost = F.leaky_relu(correlation(c1, x2_warped, cfg.corr_radius), LEAKY_SLOPE)
             if self.cmm is not None:
                 cost = self.cmm[str(level)](cost)
             feat, dflow = self.decoder(torch.cat([cost, self.reduce[str(level)](x1), flow], dim=1))

@@ -1,0 +1,76 @@
+"""A short local co-teaching run on synthetic data learns flow (unsupervised).
+
+Recipe (measured on one core; see the report of the run that added it): 64x64 pairs of pure
+background motion (``layers: 0``, ``background_motion: 16``: shifts up to 8 px plus a small
+rotation/zoom), a 2-level AMFlow decoding levels 2 and 1 (1/4, 1/2) with narrow decoder, no FMM,
+CMM or context network, and ``model.normalize_features`` (UFlow's feature normalisation before the
+cost volume: without it the raw cost is ~1e-4 flat at initialisation and the network sits on a
+zero-flow plateau for hundreds of steps). Census loss at 1/2 resolution, Adam at 2e-3, batch 4,
+no augmentation and no self-supervision (lambda2 = 0).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from coteach.config import config_from_mapping
+from coteach.flow.dataset import validation_samples
+from coteach.flow.inference import predict_flow
+from coteach.flow.peer import images_to_tensor
+from coteach.runtime.local import LocalRuntime
+from coteach.runtime.sampler import StepSource
+
+STEPS = 250
+
+
+def _config(peers: int, topology: str):
+    return config_from_mapping({
+        "task": "flow", "seed": 1, "batch_size": 4,
+        "schedule": {"epochs": 1, "epoch_size": STEPS, "lr": 2e-3, "lambda2_max": 0.0},
+        "runtime": {"kind": "local", "peers": peers, "topology": topology, "threads": 1},
+        "model": {"channels": [16, 32], "decoder_channels": [32, 32, 24, 16, 8], "output_level": 1,
+                  "fmm": False, "cmm": False, "context": False, "normalize_features": True},
+        "loss": {"scale": 0.5},
+        "augment": {"enabled": False},
+        "data": {"samples": 10000,
+                 "synthetic": {"height": 64, "width": 64, "layers": 0, "background_motion": 16}},
+    })
+
+
+def _photometric(peer, img1, img2) -> float:
+    """The peer's photometric term on a fixed batch, all pixels visible."""
+    with torch.no_grad():
+        f12, f21 = peer.model(img1, img2)
+        size = peer.objective.loss_size(*img1.shape[-2:])
+        ones = img1.new_ones(img1.shape[0], 1, *size)
+        ph, _ = peer.objective.photometric_and_smoothness(img1, img2, f12, f21, ones, ones)
+    return float(ph)
+
+
+def test_short_unsupervised_run_learns_flow(tmp_path):
+    torch.set_num_threads(1)
+    cfg = _config(peers=2, topology="pair")
+    task = cfg.entry.build(cfg.task_config, cfg.run)
+    rt = LocalRuntime(task, cfg.run, tmp_path, run_id="learn", config_hash="h")
+
+    # a fixed training batch (step 0's) for the photometric comparison
+    batch = StepSource(task, cfg.run.seed, cfg.run.batch_size, cfg.run.schedule.epoch_size).inputs(0).batch
+    b1, b2 = images_to_tensor(batch["img1"], "cpu"), images_to_tensor(batch["img2"], "cpu")
+    # held-out pairs
+    val = validation_samples(cfg.task_config.data, 8)
+    v1 = images_to_tensor(np.stack([s.img1 for s in val]), "cpu")
+    v2 = images_to_tensor(np.stack([s.img2 for s in val]), "cpu")
+    gt = torch.from_numpy(np.stack([s.flow for s in val])).permute(0, 3, 1, 2)
+    zero_epe = float(gt.norm(dim=1).mean())
+
+    ph_before = [_photometric(peer, b1, b2) for peer in rt.peers]
+    result = rt.train()
+    assert result.steps_done == STEPS
+
+    for rank, (peer, before) in enumerate(zip(rt.peers, ph_before)):
+        after = _photometric(peer, b1, b2)
+        epe = float((predict_flow(peer.model, v1, v2) - gt).norm(dim=1).mean())
+        print(f"peer {rank}: photometric {before:.2f} -> {after:.2f}; "
+              f"EPE {epe:.3f} vs zero flow {zero_epe:.3f} ({epe / zero_epe:.2f}x)")
+        assert after < 0.8 * before, (rank, before, after)
+        assert epe <= 0.7 * zero_epe, (rank, epe, zero_epe)
