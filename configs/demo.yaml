@@ -1,14 +1,16 @@
 # The demo: CoT-AMFlow co-teaching of 2 networks on the embedded synthetic data.
-# A few minutes on a 2-core laptop; the loss falls within the first hundred steps.
+# About two minutes on a 2-core laptop; the photometric loss falls as the networks lock on to the motion.
 #   coteach launch --peers 2 --config configs/demo.yaml
+# A small AMFlow (2 pyramid levels, decoding 1/4 and 1/2) keeps it quick; the paper's 6 levels need
+# larger frames and hours (see configs/ for the full model's defaults: model.channels).
 task: flow
-seed: 0
+seed: 1
 batch_size: 4
 schedule:
   epochs: 10            # T_max; R(T) reaches 1 - tau after T_k = 1 epoch, lambda2 ramps in epochs 5-6
-  epoch_size: 20        # steps per epoch -> 200 steps in all
+  epoch_size: 25        # steps per epoch -> 250 steps in all
   tau: 0.8
-  lr: 0.0005
+  lr: 0.002
   lr_decay: 0.95
 runtime:
   kind: distributed     # one process per network, pinned to one core each; `--runtime local` for one process
@@ -18,16 +20,19 @@ runtime:
 model:
   fmm: true
   cmm: true
-  channels: [16, 32, 64, 96]   # 4 pyramid levels (the paper's 6 need larger frames)
+  context: false
+  channels: [16, 32]
+  decoder_channels: [32, 32, 24, 16, 8]
+  output_level: 1
 loss:
   photometric: census
   scale: 0.5
 data:
   kind: synthetic
-  samples: 2000
+  samples: 5000
   synthetic:
     height: 64
-    width: 96
-    layers: 2
-    max_translation: 4.0
-    background_motion: 3.0
+    width: 64
+    layers: 1
+    max_translation: 6.0
+    background_motion: 16.0
