@@ -180,7 +180,8 @@ class Coordinator:
                 self.observer.on_event(f"rejected messages: {dict(sorted(self.rejected.items()))}")
 
     def close(self) -> None:
-        self.sock.close(0)
+        # a short linger lets the last STOPs reach peers that are still connected
+        self.sock.close(linger=500)
         if self.pub is not None:
             self.pub.close(0)
         if self._own_ctx:
@@ -374,8 +375,9 @@ class Coordinator:
                 plan = plan_step(self.run.schedule, step)
                 assert future is not None
                 inputs = future.result()
-                future = pool.submit(self.source.inputs, step + 1) if step + 1 < end else None
                 self._broadcast(protocol.step(self.run_id, self.incarnation, plan, inputs.batch, inputs.theta))
+                # prefetch only once STEP is out: a prefetch started before it holds the GIL and delays it
+                future = pool.submit(self.source.inputs, step + 1) if step + 1 < end else None
                 spec = self.task.exchange_spec(self.run.batch_size, plan)
                 maps = self._collect(protocol.MAPS, step, expected=spec)
                 t_relay = time.perf_counter()
