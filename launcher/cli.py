@@ -7,12 +7,15 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from coteach.data.base import DatasetError
 from coteach.runtime.checkpoint import CheckpointError
 from coteach.runtime.coordinator import RunFailed
 from coteach.runtime.config import ConfigError
 from coteach.runtime.run_dir import RunDirError
+from launcher.errors import UsageError
 
-USER_ERRORS: tuple[type[BaseException], ...] = (ConfigError, CheckpointError, RunDirError)
+USER_ERRORS: tuple[type[BaseException], ...] = (ConfigError, CheckpointError, RunDirError, DatasetError,
+                                                UsageError)
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
@@ -54,7 +57,39 @@ def build_parser() -> argparse.ArgumentParser:
     coord.add_argument("--steps", type=int, help="stop after this many steps (checkpoint at the end)")
     coord.add_argument("--run-dir", help="run folder (default runs/<config>-<time>)")
     coord.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR")
+    coord.add_argument("--no-live", action="store_true", help="plain log lines instead of the live console")
     coord.set_defaults(func=_cmd_coordinator)
+
+    mon = sub.add_parser("monitor", help="watch a run's live console from anywhere (its telemetry)",
+                         description="Show the live console of a run that publishes telemetry "
+                                     "(runtime.telemetry_bind); attaching and detaching never disturb it.")
+    from launcher.monitor import add_arguments as monitor_args
+
+    monitor_args(mon)
+    mon.set_defaults(func=_cmd_monitor)
+
+    inf = sub.add_parser("infer", help="run a trained network on image pairs, folders of frames or videos",
+                         description="Write .flo (or KITTI PNG) flow and a colour-coded PNG per pair of frames, "
+                                     "optionally an mp4 of frames and flow side by side.")
+    from launcher.infer import add_arguments as infer_args
+
+    infer_args(inf)
+    inf.set_defaults(func=_cmd_infer)
+
+    exp = sub.add_parser("export", help="export a trained network as TorchScript or ONNX",
+                         description="Export a checkpoint's network: two padded images in, the full-resolution "
+                                     "forward flow out, traced for one input size.")
+    from launcher.export import add_arguments as export_args
+
+    export_args(exp)
+    exp.set_defaults(func=_cmd_export)
+
+    plot = sub.add_parser("plot", help="PNG plots of a run's metrics (losses, schedule, occlusion, disagreement)",
+                          description="Plot a run's metrics.jsonl over steps, one line per peer.")
+    from launcher.plot import add_arguments as plot_args
+
+    plot_args(plot)
+    plot.set_defaults(func=_cmd_plot)
 
     keys = sub.add_parser("keys", help="CURVE keys for runs across hosts",
                           description="CURVE key pairs and the allow-list (runtime.curve, runtime.keys_dir).")
@@ -79,6 +114,30 @@ def _cmd_coordinator(args: argparse.Namespace) -> int:
     from launcher.launch import coordinate
 
     return coordinate(args)
+
+
+def _cmd_monitor(args: argparse.Namespace) -> int:
+    from launcher.monitor import monitor
+
+    return monitor(args)
+
+
+def _cmd_infer(args: argparse.Namespace) -> int:
+    from launcher.infer import infer
+
+    return infer(args)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from launcher.export import export
+
+    return export(args)
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from launcher.plot import plot
+
+    return plot(args)
 
 
 def _cmd_keys_generate(args: argparse.Namespace) -> int:
@@ -108,6 +167,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"coteach: run failed: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        if args.debug:
+            raise
+        print("coteach: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

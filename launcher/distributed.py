@@ -77,11 +77,14 @@ def _public(endpoint: str) -> str:
 
 def launch_distributed(cfg: Config, task: Task, run_dir: Path, info: RunInfo, *, steps: int | None,
                        resume: bool, observer: RunObserver, local_peers: bool = True,
-                       bind: str | None = None) -> RunResult:
+                       bind: str | None = None, telemetry=None) -> RunResult:
     """Run the coordinator here; with ``local_peers`` also start and supervise the peers.
 
     ``bind`` (default ``runtime.bind``, else a private ipc socket or a free loopback port) is where
     the coordinator listens; without local peers it must be reachable by the worker hosts.
+    ``telemetry`` (a launcher.telemetry.TelemetryPublisher, bound at ``runtime.telemetry_bind``): the
+    Coordinator sends its step messages on that socket (instead of binding its own), next to the
+    launcher's run, event and end messages; the launcher closes it after the run's summary is out.
     """
     rt = cfg.run.runtime
     bind = bind or rt.bind
@@ -108,10 +111,14 @@ def launch_distributed(cfg: Config, task: Task, run_dir: Path, info: RunInfo, *,
     try:
         try:
             coordinator = Coordinator(task, cfg.run, run_dir, run_id=info.run_id, config_text=cfg.yaml_text(),
-                                      bind=bind, observer=observer, telemetry_bind=rt.telemetry_bind,
+                                      bind=bind, observer=observer,
+                                      telemetry_bind=None if telemetry is not None else rt.telemetry_bind,
                                       curve=curve, key_ranks=key_ranks, ctx=ctx)
         except zmq.ZMQError as exc:
             raise ConfigError(f"cannot listen at {bind}: {exc.strerror}") from None
+        if telemetry is not None:  # same thread as the launcher's own messages: one socket is safe
+            coordinator.pub = telemetry.sock
+            telemetry.publish_steps = False
         if not local_peers:
             connections = _Connections(coordinator.sock)
         security = f"CURVE, {len(key_ranks)} allow-listed keys" if key_ranks is not None else "no CURVE"
@@ -137,6 +144,8 @@ def launch_distributed(cfg: Config, task: Task, run_dir: Path, info: RunInfo, *,
             connections.wait_closed(timeout_s=5.0)
             connections.close()
         if coordinator is not None:
+            if telemetry is not None:
+                coordinator.pub = None  # the launcher's socket: it closes it itself
             coordinator.close()
         if auth is not None:
             auth.stop()

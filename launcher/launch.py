@@ -1,15 +1,22 @@
 """``coteach launch`` and ``coteach coordinator``: resolve the config, open the run folder, run the chosen
-runtime (the coordinator alone for ``coordinator``), summarise."""
+runtime (the coordinator alone for ``coordinator``) under a console, summarise.
+
+The console is the live view of launcher/console.py on a terminal, else (or with ``--no-live``) one
+plain line per step (:class:`PlainLog`). With ``runtime.telemetry_bind`` the run also publishes
+telemetry there for ``coteach monitor`` (launcher/telemetry.py).
+"""
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Callable, Sequence
 
 from coteach.config import Config, load_config
 from coteach.runtime.config import ConfigError
+from coteach.runtime.coordinator import RunFailed
 from coteach.runtime.local import LocalRuntime, RunObserver, RunResult
 from coteach.runtime.run_dir import RunInfo, create_run_dir, default_run_dir, open_run_dir
 from coteach.runtime.schedule import StepPlan
@@ -22,6 +29,8 @@ class PlainLog(RunObserver):
         self.every = max(1, every)
         self.stream = stream or sys.stdout
         self.t0 = time.perf_counter()
+        self.first: int | None = None
+        self.last: int | None = None
 
     def on_start(self, first_step: int, last_step: int) -> None:
         self.first, self.last = first_step, last_step
@@ -33,7 +42,8 @@ class PlainLog(RunObserver):
         losses = " ".join(
             f"p{r['peer']}={r['loss']:.4f}(ph {r.get('loss_ph', 0):.3f} sm {r.get('loss_sm', 0):.3f} "
             f"ss {r.get('loss_ss', 0):.3f})" for r in records)
-        print(f"step {plan.step + 1}/{self.last} epoch {plan.epoch} R={plan.R:.3f} "
+        last = self.last if self.last is not None else "?"
+        print(f"step {plan.step + 1}/{last} epoch {plan.epoch} R={plan.R:.3f} "
               f"lambda2={plan.lambda2:.3f} lr={plan.lr:.2e} {losses}", file=self.stream, flush=True)
 
     def on_event(self, text: str) -> None:
@@ -65,8 +75,8 @@ def resolve_config(args: argparse.Namespace) -> tuple[Config, Path, bool]:
     return cfg, run_dir, False
 
 
-def open_run(args: argparse.Namespace) -> tuple[Config, Path, bool, RunInfo]:
-    """Resolve the config and create (or, with --resume, open) the run folder."""
+def check_run(args: argparse.Namespace) -> tuple[Config, Path, bool]:
+    """Resolve the config and check what can be checked before the run folder exists."""
     cfg, run_dir, resume = resolve_config(args)
     rt = cfg.run.runtime
     if rt.curve and (rt.kind == "distributed" or getattr(args, "command", None) == "coordinator"):
@@ -74,54 +84,177 @@ def open_run(args: argparse.Namespace) -> tuple[Config, Path, bool, RunInfo]:
 
         load_server_keys(rt.keys_dir or "")  # a missing key is an error before the run folder exists
         load_allowlist(rt.keys_dir or "").for_peers(rt.peers)
+    return cfg, run_dir, resume
+
+
+def make_run_dir(cfg: Config, run_dir: Path, resume: bool) -> RunInfo:
+    """Create (or, with --resume, open) the run folder."""
     if not resume:
-        info = create_run_dir(run_dir, cfg.yaml_text(), cfg.task, cfg.config_hash())
-    else:
-        info, _ = open_run_dir(run_dir)
-    return cfg, run_dir, resume, info
+        return create_run_dir(run_dir, cfg.yaml_text(), cfg.task, cfg.config_hash())
+    return open_run_dir(run_dir)[0]
 
 
-def report(result: RunResult, run_dir: Path, resume_cmd: str) -> int:
-    """The summary lines of a finished (or interrupted) run; its exit status."""
-    print(f"coteach: {'interrupted' if result.interrupted else 'done'} after {result.steps_done} steps "
-          f"in {result.wall_s:.1f} s; metrics {run_dir / 'metrics.jsonl'}", flush=True)
+def open_run_with_telemetry(args: argparse.Namespace):
+    """Resolve the config, bind ``runtime.telemetry_bind`` (if set) and create (or, with --resume, open)
+    the run folder; binding first, a bad address leaves no run folder behind."""
+    cfg, run_dir, resume = check_run(args)
+    telemetry = None
+    if cfg.run.runtime.telemetry_bind:
+        from launcher.telemetry import TelemetryPublisher
+
+        telemetry = TelemetryPublisher(cfg.run.runtime.telemetry_bind)
+    try:
+        info = make_run_dir(cfg, run_dir, resume)
+    except BaseException:
+        if telemetry is not None:
+            telemetry.close()
+        raise
+    return cfg, run_dir, resume, info, telemetry
+
+
+def summary(result: RunResult, run_dir: Path, resume_cmd: str, task: str,
+            first_step: int | None) -> tuple[list[str], int]:
+    """The summary lines of a finished (or interrupted) run and its exit status."""
+    ran = max(0, result.steps_done - (first_step or 0))
+    rate = f"{ran / result.wall_s:.2f} steps/s" if result.wall_s > 0 and ran else "no steps run"
+    lines = [f"coteach: {'interrupted' if result.interrupted else 'done'} after {result.steps_done} steps "
+             f"in {result.wall_s:.1f} s ({rate}); metrics {run_dir / 'metrics.jsonl'}"]
     for r in result.final:
-        print(f"  peer {r['peer']}: loss {r['loss']:.4f}", flush=True)
+        parts = " ".join(f"{name} {r[key]:.4f}" for key, name in (("loss_ph", "ph"), ("loss_sm", "sm"),
+                                                                   ("loss_ss", "ss"))
+                         if isinstance(r.get(key), (int, float)))
+        loss = f"{r['loss']:.4f}" if isinstance(r.get("loss"), (int, float)) else "nan"
+        lines.append(f"  peer {r['peer']}: loss {loss}" + (f" ({parts})" if parts else ""))
     if result.checkpoint is not None:
-        print(f"  checkpoint: {result.checkpoint}", flush=True)
+        lines.append(f"  checkpoint: {result.checkpoint}")
+        if task == "flow":
+            lines.append(f"  run inference: coteach infer --checkpoint {result.checkpoint} FRAME1 FRAME2 "
+                         f"--out {run_dir / 'infer'}   (or a folder of frames, or a video)")
+    lines.append(f"  plots: coteach plot {run_dir}")
     if result.interrupted:
-        print(f"  resume with: {resume_cmd}", flush=True)
-        return 130
-    return 0
+        lines.append(f"  resume with: {resume_cmd}")
+        return lines, 130
+    return lines, 0
+
+
+def run_header(cfg: Config, args: argparse.Namespace, run_dir: Path, info: RunInfo, runtime: str) -> dict[str, Any]:
+    """What the console's header shows (and telemetry sends) about a run."""
+    rt = cfg.run.runtime
+    config = getattr(args, "config", None) or str(run_dir / "config.yaml")
+    return {"run_dir": str(run_dir), "run_id": info.run_id, "task": cfg.task, "config": str(config),
+            "runtime": runtime, "topology": rt.topology, "peers": rt.peers,
+            "epochs": cfg.run.schedule.epochs, "epoch_size": cfg.run.schedule.epoch_size}
+
+
+class RunView:
+    """The console (live or plain) and the telemetry of one run, as a context manager.
+
+    ``observer`` is what the runtime reports to. :meth:`run` runs the training; a failure is also
+    sent to telemetry. On exit the live view stops (also on Ctrl-C or an error) and telemetry closes.
+    """
+
+    def __init__(self, args: argparse.Namespace, header: dict[str, Any], telemetry=None):
+        from launcher.console import ConsoleState, Fanout, LiveConsole
+
+        self.state = ConsoleState(header=header)
+        self.telemetry = telemetry  # a launcher.telemetry.TelemetryPublisher, already bound
+        if telemetry is not None:
+            telemetry.state = self.state
+            header["telemetry"] = telemetry.monitor_command
+        self.live = LiveConsole(self.state) if (not getattr(args, "no_live", False) and sys.stdout.isatty()) else None
+        shown: RunObserver = self.live if self.live is not None else PlainLog()
+        self.observer = Fanout([self.state, shown, self.telemetry])
+
+    def __enter__(self) -> "RunView":
+        if self.telemetry is not None:
+            print(f"coteach: telemetry on {self.telemetry.endpoint}; watch from any host with: "
+                  f"{self.telemetry.monitor_command}", flush=True)
+        try:
+            if self.live is not None:
+                self.live.__enter__()
+        except BaseException:
+            self._close_telemetry()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            if self.live is not None:
+                self.live.__exit__(*exc)
+        finally:
+            self._close_telemetry()
+
+    def _close_telemetry(self) -> None:
+        if self.telemetry is not None:
+            self.telemetry.close()
+
+    def run(self, train: Callable[[], RunResult]) -> RunResult:
+        try:
+            result = train()
+        except Exception as exc:  # monitors learn that the run is over, then the error goes up
+            self.state.finish("failed")
+            if self.telemetry is not None:
+                what = "run failed" if isinstance(exc, RunFailed) else "error"
+                self.telemetry.publish_end("failed", [f"coteach: {what}: {exc}"])
+            raise
+        self.state.finish("interrupted" if result.interrupted else "done")
+        return result
+
+    def end(self, result: RunResult, lines: Sequence[str]) -> None:
+        if self.telemetry is not None:
+            self.telemetry.publish_end("interrupted" if result.interrupted else "done", lines)
+
+
+def _finish(view: RunView, result: RunResult, run_dir: Path, resume_cmd: str, task: str) -> tuple[list[str], int]:
+    lines, status = summary(result, run_dir, resume_cmd, task, view.state.first_step)
+    view.end(result, lines)
+    return lines, status
 
 
 def launch(args: argparse.Namespace) -> int:
-    cfg, run_dir, resume, info = open_run(args)
+    cfg, run_dir, resume, info, telemetry = open_run_with_telemetry(args)
     rt = cfg.run.runtime
     print(f"coteach: run folder {run_dir} (run {info.run_id}, task {cfg.task}, runtime {rt.kind}, "
           f"{rt.peers} peers, topology {rt.topology})", flush=True)
-    task = cfg.entry.build(cfg.task_config, cfg.run)
-    observer = PlainLog()
-    if rt.kind == "local":
-        runtime = LocalRuntime(task, cfg.run, run_dir, run_id=info.run_id, config_hash=info.config_hash,
-                               observer=observer)
-        result = runtime.train(steps=args.steps, resume=resume)
-    else:
-        from launcher.distributed import launch_distributed
+    resume_cmd = f"coteach launch --resume {run_dir}"
+    view = RunView(args, run_header(cfg, args, run_dir, info, rt.kind), telemetry)
+    with view:
+        task = cfg.entry.build(cfg.task_config, cfg.run)
+        if rt.kind == "local":
+            from launcher.console import hostname
 
-        result = launch_distributed(cfg, task, run_dir, info, steps=args.steps, resume=resume, observer=observer)
-    return report(result, run_dir, f"coteach launch --resume {run_dir}")
+            runtime = LocalRuntime(task, cfg.run, run_dir, run_id=info.run_id, config_hash=info.config_hash,
+                                   observer=view.observer)
+            view.observer.on_peers([{"rank": r, "pid": os.getpid(), "host": hostname(), "device": rt.device,
+                                     "incarnation": 0} for r in range(rt.peers)])
+            result = view.run(lambda: runtime.train(steps=args.steps, resume=resume))
+        else:
+            from launcher.distributed import launch_distributed
+
+            result = view.run(lambda: launch_distributed(cfg, task, run_dir, info, steps=args.steps, resume=resume,
+                                                         observer=view.observer, telemetry=view.telemetry))
+        lines, status = _finish(view, result, run_dir, resume_cmd, cfg.task)
+    for line in lines:
+        print(line, flush=True)
+    return status
 
 
 def coordinate(args: argparse.Namespace) -> int:
     """``coteach coordinator``: the coordinator alone; peers join with ``coteach worker --connect``."""
     from launcher.distributed import launch_distributed
 
-    cfg, run_dir, resume, info = open_run(args)
+    cfg, run_dir, resume, info, telemetry = open_run_with_telemetry(args)
     rt = cfg.run.runtime
     print(f"coteach: run folder {run_dir} (run {info.run_id}, task {cfg.task}, coordinator only, "
           f"{rt.peers} peers, topology {rt.topology}, CURVE {'on' if rt.curve else 'off'})", flush=True)
-    task = cfg.entry.build(cfg.task_config, cfg.run)
-    result = launch_distributed(cfg, task, run_dir, info, steps=args.steps, resume=resume,
-                                observer=PlainLog(), local_peers=False, bind=args.bind)
-    return report(result, run_dir, f"coteach coordinator --resume {run_dir} --bind {args.bind}")
+    resume_cmd = f"coteach coordinator --resume {run_dir} --bind {args.bind}"
+    view = RunView(args, run_header(cfg, args, run_dir, info, "coordinator"), telemetry)
+    with view:
+        task = cfg.entry.build(cfg.task_config, cfg.run)
+        result = view.run(lambda: launch_distributed(cfg, task, run_dir, info, steps=args.steps, resume=resume,
+                                                     observer=view.observer, local_peers=False, bind=args.bind,
+                                                     telemetry=view.telemetry))
+        lines, status = _finish(view, result, run_dir, resume_cmd, cfg.task)
+    for line in lines:
+        print(line, flush=True)
+    return status

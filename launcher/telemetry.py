@@ -1,0 +1,351 @@
+"""Telemetry: what ``coteach launch`` publishes on ``runtime.telemetry_bind`` and ``coteach monitor`` reads.
+
+A ZeroMQ PUB socket; every message is two frames ``[b"telemetry", JSON object]`` of at most
+:data:`MAX_BYTES`. Subscribers attach and detach at any time without the run noticing (a PUB socket
+never waits for them: a slow one loses messages, see ``SNDHWM``). Message types:
+
+- step (the Coordinator's own message, no ``type``; ``"type": "step"`` when the launcher sends it for
+  the local runtime): ``run_id, step, records`` (one metrics record per peer, see
+  coteach/runtime/metrics.py) and, from the Coordinator, ``wall_s, relay_s, incarnation, rejected``;
+- ``"type": "run"``, every 2 s and at every change of membership: ``run_id``, ``header`` (run folder,
+  task, config, runtime, topology, peers, epochs, epoch_size), ``first_step, last_step, steps_done,
+  status, elapsed_s``, ``peers`` (rank, status, pid, host, device, core) and the last events, so a
+  monitor that attaches late shows the whole console at once;
+- ``"type": "event"``: ``run_id, seq, time, text`` (checkpoints, restarts, rejected messages, warnings);
+- ``"type": "end"``: ``run_id, status`` (done, interrupted, failed) and ``summary`` (the lines
+  ``coteach launch`` prints at the end).
+
+:func:`parse_message` checks every received message against these shapes (sizes, key sets, types,
+ranges) and returns a cleaned copy, or None for anything else; the monitor drops those.
+"""
+from __future__ import annotations
+
+import json
+import math
+import socket
+import threading
+import time
+from typing import Any, Sequence
+
+import zmq
+
+from coteach.runtime.config import ConfigError
+from coteach.runtime.local import RunObserver
+from coteach.runtime.schedule import StepPlan
+from launcher.console import ConsoleState, clean
+
+TOPIC = b"telemetry"
+MAX_BYTES = 256 * 1024
+MAX_PEERS = 64
+MAX_RECORD_KEYS = 48
+INFO_EVERY_S = 2.0
+EVENTS_REPLAYED = 20
+_HEADER_KEYS = ("run_dir", "run_id", "task", "config", "runtime", "topology", "peers", "epochs", "epoch_size",
+                "telemetry")
+_RECORD_REQUIRED = ("step", "epoch", "peer", "R", "lambda2", "lr")
+
+
+def public_address(endpoint: str) -> str:
+    """The address a monitor should connect to for a bound endpoint (a wildcard host -> this host)."""
+    for wildcard in ("tcp://0.0.0.0:", "tcp://*:", "tcp://[::]:"):
+        if endpoint.startswith(wildcard):
+            return f"tcp://{socket.gethostname()}:{endpoint[len(wildcard):]}"
+    return endpoint
+
+
+def _finite(v: float | None) -> float | None:
+    return v if v is None or math.isfinite(v) else None
+
+
+class TelemetryPublisher(RunObserver):
+    """Binds the PUB socket and sends what ``state`` holds (set it before the run starts); put it
+    after ``state`` in a Fanout.
+
+    Sends only from the thread that made it (a socket is not thread-safe): events that arrive from
+    another thread (the CURVE authenticator) go out with the next call from that thread.
+    """
+
+    def __init__(self, bind: str, state: ConsoleState | None = None, ctx: zmq.Context | None = None):
+        self.state = state if state is not None else ConsoleState()
+        self._own_ctx = ctx is None
+        self.ctx = zmq.Context() if ctx is None else ctx
+        self.sock = self.ctx.socket(zmq.PUB)
+        self.sock.setsockopt(zmq.SNDHWM, 1000)
+        self.sock.setsockopt(zmq.LINGER, 1000)  # the end message still goes out on close
+        try:
+            self.sock.bind(bind)
+        except zmq.ZMQError as exc:
+            self.sock.close(0)
+            if self._own_ctx:
+                self.ctx.term()
+            raise ConfigError(f"runtime.telemetry_bind: cannot bind {bind!r} ({exc.strerror}); use e.g. "
+                              f"tcp://0.0.0.0:5556 or tcp://127.0.0.1:*") from None
+        self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.address = public_address(self.endpoint)
+        self.publish_steps = True  # False while the Coordinator sends its own step messages on self.sock
+        self._owner = threading.get_ident()
+        self._sent_seq = 0
+        self._info_at = -1e9
+        self._last_step_t: float | None = None
+        self.closed = False
+
+    @property
+    def monitor_command(self) -> str:
+        return f"coteach monitor --connect {self.address}"
+
+    # -- sending -----------------------------------------------------------------------------------
+    def _send(self, body: dict) -> None:
+        if self.closed:
+            return
+        data = json.dumps(body, allow_nan=False, default=str).encode()
+        if len(data) > MAX_BYTES:
+            return
+        try:
+            self.sock.send_multipart([TOPIC, data], flags=zmq.NOBLOCK)
+        except zmq.ZMQError:
+            pass
+
+    def _mine(self) -> bool:
+        return threading.get_ident() == self._owner
+
+    def _flush_events(self) -> None:
+        with self.state.lock:
+            new = [e for e in self.state.events if e.seq > self._sent_seq]
+        for e in new:
+            self._send({"type": "event", "run_id": self._run_id(), "seq": e.seq, "time": e.time, "text": e.text})
+            self._sent_seq = e.seq
+
+    def _run_id(self) -> str:
+        return str(self.state.header.get("run_id", ""))
+
+    def publish_info(self) -> None:
+        """The ``run`` message (header, progress, peers, recent events)."""
+        s = self.state
+        with s.lock:
+            body = {"type": "run", "run_id": self._run_id(),
+                    "header": {k: s.header[k] for k in _HEADER_KEYS if k in s.header},
+                    "first_step": s.first_step, "last_step": s.last_step, "steps_done": s.steps_done,
+                    "status": s.status, "elapsed_s": s.elapsed(), "incarnation": s.incarnation,
+                    "peers": s.peer_dicts(),
+                    "events": [[e.seq, e.time, e.text] for e in list(s.events)[-EVENTS_REPLAYED:]]}
+        self._info_at = time.monotonic()
+        self._send(body)
+
+    def publish_end(self, status: str, summary: Sequence[str]) -> None:
+        if not self._mine():
+            return
+        self._flush_events()
+        self.publish_info()
+        self._send({"type": "end", "run_id": self._run_id(), "status": status,
+                    "summary": [clean(line) for line in summary][:50]})
+
+    # -- RunObserver -------------------------------------------------------------------------------
+    def on_start(self, first_step: int, last_step: int) -> None:
+        if self._mine():
+            self._flush_events()
+            self.publish_info()
+
+    def on_peers(self, peers: Sequence[dict]) -> None:
+        if self._mine():
+            self._flush_events()
+            self.publish_info()
+
+    def on_step(self, plan: StepPlan, records: Sequence[dict]) -> None:
+        if not self._mine():
+            return
+        self._flush_events()
+        now = time.perf_counter()
+        if self.publish_steps:
+            wall = None if self._last_step_t is None else now - self._last_step_t
+            self._send({"type": "step", "run_id": self._run_id(), "step": plan.step, "wall_s": _finite(wall),
+                        "incarnation": self.state.incarnation, "records": list(records)})
+        self._last_step_t = now
+        if time.monotonic() - self._info_at >= INFO_EVERY_S:
+            self.publish_info()
+
+    def on_event(self, text: str) -> None:
+        if self._mine():
+            self._flush_events()
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        self.sock.close()  # LINGER: what is queued still goes out (at most 1 s)
+        if self._own_ctx:
+            self.ctx.term()
+
+
+# ------------------------------------------------------------------------------------------ checking
+class _Bad(Exception):
+    pass
+
+
+def _int(v: Any, lo: int = 0, hi: int = 2**53) -> int:
+    if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+        raise _Bad
+    return v
+
+
+def _opt_int(v: Any, lo: int = 0, hi: int = 2**53) -> int | None:
+    return None if v is None else _int(v, lo, hi)
+
+
+def _num(v: Any) -> float:
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+        raise _Bad
+    return float(v)
+
+
+def _opt_num(v: Any) -> float | None:
+    return None if v is None else _num(v)
+
+
+def _str(v: Any, limit: int) -> str:
+    if not isinstance(v, str) or len(v) > limit:
+        raise _Bad
+    return clean(v, limit)
+
+
+def _opt_str(v: Any, limit: int) -> str | None:
+    return None if v is None else _str(v, limit)
+
+
+def _dict(v: Any, limit: int) -> dict:
+    if not isinstance(v, dict) or len(v) > limit:
+        raise _Bad
+    return v
+
+
+def _list(v: Any, limit: int) -> list:
+    if not isinstance(v, list) or len(v) > limit:
+        raise _Bad
+    return v
+
+
+def _record(v: Any) -> dict[str, Any]:
+    raw = _dict(v, MAX_RECORD_KEYS)
+    out: dict[str, Any] = {"step": _int(raw.get("step")), "epoch": _int(raw.get("epoch")),
+                           "peer": _int(raw.get("peer"), 0, MAX_PEERS - 1)}
+    for key in ("R", "lambda2", "lr"):
+        out[key] = _num(raw.get(key))
+    for key, value in raw.items():
+        if key in out:
+            continue
+        if not isinstance(key, str) or len(key) > 40:
+            raise _Bad
+        out[clean(key, 40)] = _opt_num(value)  # every other value is a number or null (non-finite)
+    return out
+
+
+def _step(body: dict) -> dict[str, Any]:
+    records = [_record(r) for r in _list(body.get("records"), MAX_PEERS)]
+    step = _int(body.get("step"))
+    if not records or any(r["step"] != step for r in records) or len({r["peer"] for r in records}) != len(records):
+        raise _Bad
+    rejected = body.get("rejected")
+    out = {"type": "step", "run_id": _str(body.get("run_id"), 64), "step": step, "records": records,
+           "wall_s": _opt_num(body.get("wall_s")), "relay_s": _opt_num(body.get("relay_s")),
+           "incarnation": _opt_int(body.get("incarnation"))}
+    if rejected is not None:
+        out["rejected"] = {_str(k, 40): _int(n) for k, n in _dict(rejected, 32).items()}
+    return out
+
+
+def _peer(v: Any) -> dict[str, Any]:
+    raw = _dict(v, 16)
+    return {"rank": _int(raw.get("rank"), 0, MAX_PEERS - 1), "status": _str(raw.get("status", "running"), 32),
+            "pid": _opt_int(raw.get("pid"), 0, 2**31), "host": _str(raw.get("host", ""), 255),
+            "device": _str(raw.get("device", ""), 64), "core": _opt_str(raw.get("core"), 64),
+            "rejected": _int(raw.get("rejected", 0))}
+
+
+def _run(body: dict) -> dict[str, Any]:
+    header_raw = _dict(body.get("header"), 32)
+    header: dict[str, Any] = {}
+    for key in _HEADER_KEYS:
+        if key not in header_raw:
+            continue
+        value = header_raw[key]
+        if key in ("peers", "epochs", "epoch_size"):
+            header[key] = _int(value)
+        else:
+            header[key] = _opt_str(value, 1000)
+    events = []
+    for e in _list(body.get("events", []), EVENTS_REPLAYED * 5):
+        e = _list(e, 3)
+        if len(e) != 3:
+            raise _Bad
+        events.append((_int(e[0]), _num(e[1]), _str(e[2], 2000)))
+    return {"type": "run", "run_id": _str(body.get("run_id"), 64), "header": header,
+            "first_step": _opt_int(body.get("first_step")), "last_step": _opt_int(body.get("last_step")),
+            "steps_done": _opt_int(body.get("steps_done")), "status": _str(body.get("status", "running"), 32),
+            "elapsed_s": _opt_num(body.get("elapsed_s")), "incarnation": _opt_int(body.get("incarnation")),
+            "peers": [_peer(p) for p in _list(body.get("peers", []), MAX_PEERS)], "events": events}
+
+
+def _event(body: dict) -> dict[str, Any]:
+    return {"type": "event", "run_id": _str(body.get("run_id"), 64), "seq": _int(body.get("seq")),
+            "time": _num(body.get("time")), "text": _str(body.get("text"), 2000)}
+
+
+def _end(body: dict) -> dict[str, Any]:
+    status = _str(body.get("status"), 32)
+    if status not in ("done", "interrupted", "failed"):
+        raise _Bad
+    return {"type": "end", "run_id": _str(body.get("run_id"), 64), "status": status,
+            "summary": [_str(line, 2000) for line in _list(body.get("summary", []), 50)]}
+
+
+_PARSERS = {"step": _step, "run": _run, "event": _event, "end": _end}
+
+
+def _no_constants(name: str) -> None:
+    raise _Bad  # NaN, Infinity: not JSON
+
+
+def parse_message(frames: Sequence[bytes]) -> dict[str, Any] | None:
+    """A received telemetry message, checked and cleaned; None if it is not a valid one."""
+    if len(frames) != 2 or bytes(frames[0]) != TOPIC or len(frames[1]) > MAX_BYTES:
+        return None
+    try:
+        body = json.loads(bytes(frames[1]).decode("utf-8"), parse_constant=_no_constants)
+        if not isinstance(body, dict) or len(body) > 32:
+            return None
+        kind = body.get("type", "step")  # the Coordinator's step messages have no type
+        parser = _PARSERS.get(kind) if isinstance(kind, str) else None
+        return None if parser is None else parser(body)
+    except (_Bad, ValueError, UnicodeDecodeError, RecursionError, TypeError):
+        return None
+
+
+def apply(state: ConsoleState, msg: dict[str, Any]) -> None:
+    """Update a monitor's ``state`` with a message from :func:`parse_message`."""
+    kind = msg["type"]
+    with state.lock:
+        if kind == "run":
+            header = {k: v for k, v in msg["header"].items() if v is not None}
+            state.header.update(header, run_id=msg["run_id"])
+            if msg["last_step"] is not None:
+                state.first_step, state.last_step = msg["first_step"], msg["last_step"]
+            if msg["steps_done"] is not None and (state.steps_done is None or state.plan is None):
+                state.steps_done = msg["steps_done"]
+            if msg["incarnation"] is not None:
+                state.incarnation = msg["incarnation"]
+            if state.status not in ("done", "interrupted", "failed"):
+                state.status = msg["status"]
+            if msg["peers"]:
+                state.on_peers(msg["peers"])
+                for p in msg["peers"]:
+                    state.peers[p["rank"]].rejected = p["rejected"]
+            for seq, when, text in msg["events"]:
+                state.event(text, when=when, seq=seq)
+        elif kind == "step":
+            plan = {k: msg["records"][0][k] for k in ("step", "epoch", "R", "lambda2", "lr")}
+            if msg["incarnation"] is not None:
+                state.incarnation = msg["incarnation"]
+            state.step(plan, msg["records"], msg.get("rejected"))
+        elif kind == "event":
+            state.event(msg["text"], when=msg["time"], seq=msg["seq"])
+        elif kind == "end":
+            state.finish(msg["status"])

@@ -1,0 +1,230 @@
+"""The live console's content (rendered in memory), the telemetry checks, and `coteach monitor` fed by a
+test publisher."""
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zmq
+from rich.console import Console
+
+from coteach.runtime.schedule import StepPlan
+from launcher.console import ConsoleState, cores_of, hostname, render
+from launcher.telemetry import MAX_BYTES, TOPIC, TelemetryPublisher, apply, parse_message
+
+ROOT = Path(__file__).resolve().parents[2]
+HEADER = {"run_dir": "runs/demo-1", "run_id": "abc123", "task": "flow", "config": "configs/demo.yaml",
+          "runtime": "distributed", "topology": "ring", "peers": 3, "epochs": 10, "epoch_size": 20}
+
+
+def record(step: int, peer: int, loss: float) -> dict:
+    return {"step": step, "epoch": step // 20, "peer": peer, "R": 0.84, "lambda2": 0.05, "lr": 3.2e-4,
+            "step_time_s": 0.5 + peer, "loss": loss, "loss_ph": loss - 0.1, "loss_sm": 0.02, "loss_ss": 0.003,
+            "occluded": 0.125, "filtered": 0.25, "disagreement": 0.0421 + peer}
+
+
+def text_of(state: ConsoleState, width: int = 170) -> str:
+    console = Console(record=True, width=width, color_system=None)
+    console.print(render(state))
+    return console.export_text()
+
+
+def a_state() -> ConsoleState:
+    state = ConsoleState(header=dict(HEADER))
+    state.on_event("coordinator at ipc:///tmp/x (no CURVE); starting 3 peers")
+    state.on_start(0, 200)
+    state.on_peers([{"rank": r, "pid": os.getpid(), "host": hostname(), "device": "cpu", "incarnation": 0}
+                    for r in range(3)])
+    for step in range(5):
+        state.on_step(StepPlan(step, 0, 0.84, 0.05, 3.2e-4), [record(step, r, 1.5 - 0.1 * r) for r in range(3)])
+    state.on_event("checkpoint at step 5: runs/demo-1/checkpoints/step_00000005")
+    return state
+
+
+def test_console_shows_the_run_a_row_per_peer_and_the_schedule():
+    state = a_state()
+    text = text_of(state)
+    for part in ("run abc123", "runs/demo-1", "configs/demo.yaml", "distributed", "ring",
+                 "R 0.840", "lambda2 0.050", "lr 3.20e-04", "5/200", "steps/s", "ETA",
+                 "checkpoint at step 5", "starting 3 peers"):
+        assert part in text, part
+    rows = [line.split() for line in text.splitlines() if line.split()[:1] in (["0"], ["1"], ["2"])]
+    assert [r[0] for r in rows] == ["0", "1", "2"], text
+    core = cores_of(os.getpid())
+    for rank, row in enumerate(rows):
+        loss = 1.5 - 0.1 * rank
+        assert row[1] == "running" and row[2] == str(os.getpid()) and row[3] == core and row[4] == "cpu", row
+        assert row[5:] == [f"{loss:.4f}", f"{loss - 0.1:.4f}", "0.0200", "0.0030", f"{0.5 + rank:.2f}",
+                           "12.5%", "25.0%", f"{0.0421 + rank:.4f}"], row
+
+
+def test_console_statuses_follow_faults_and_untrusted_text_is_shown_literally():
+    state = a_state()
+    state.on_event("fault: peer 1 at step 5: process exited with status -9")
+    state.on_event("restart 1/2: incarnation 1, continuing at step 5")
+    state.on_event("rejected a message from peer 2 ([bold]size[/bold]: \x1b[31mred\x07)")
+    text = text_of(state)
+    rows = {line.split()[0]: line for line in text.splitlines() if line.split()[:1] in (["0"], ["1"], ["2"])}
+    assert "fault" in rows["1"] and "restarting" in rows["0"] and "1 rejected" in rows["2"]
+    assert "[bold]size[/bold]: ?[31mred?" in text  # markup not interpreted, control characters replaced
+    assert "status restarting" in text
+
+
+def test_console_without_a_step_yet():
+    state = ConsoleState(header=dict(HEADER))
+    text = text_of(state)
+    assert "no step yet" in text and "no peers yet" in text and "waiting to start" in text
+
+
+# ------------------------------------------------------------------------------------------ telemetry
+def frames(body) -> list[bytes]:
+    return [TOPIC, json.dumps(body).encode()]
+
+
+GOOD_STEP = {"run_id": "abc123", "step": 4, "wall_s": 0.5, "relay_s": 0.001, "incarnation": 0,
+             "rejected": {"stale": 2}, "records": [record(4, 0, 1.5), record(4, 1, 1.4)]}
+
+
+@pytest.mark.parametrize("bad", [
+    [b"other", json.dumps(GOOD_STEP).encode()],                     # wrong topic
+    [TOPIC],                                                         # frame count
+    [TOPIC, json.dumps(GOOD_STEP).encode(), b"x"],
+    [TOPIC, b"{not json"],
+    [TOPIC, b"\xff\xfe"],
+    [TOPIC, b"[1, 2, 3]"],                                           # not an object
+    [TOPIC, b'{"run_id": "a", "step": NaN, "records": []}'],         # NaN is not JSON
+    [TOPIC, b" " * (MAX_BYTES + 1)],                                 # too big
+    [TOPIC, b"[" * 100000 + b"]" * 100000],                          # deep nesting
+    frames({**GOOD_STEP, "step": "4"}),                              # wrong type
+    frames({**GOOD_STEP, "step": True}),                             # bool is not an int
+    frames({**GOOD_STEP, "step": 5}),                                # records of another step
+    frames({**GOOD_STEP, "records": []}),
+    frames({**GOOD_STEP, "records": [record(4, 0, 1.5), record(4, 0, 1.5)]}),  # a peer twice
+    frames({**GOOD_STEP, "records": [{k: v for k, v in record(4, 0, 1.0).items() if k != "lr"}]}),
+    frames({**GOOD_STEP, "records": [dict(record(4, 0, 1.0), peer=64)]}),
+    frames({**GOOD_STEP, "records": [dict(record(4, 0, 1.0), loss="low")]}),
+    frames({**GOOD_STEP, "records": [dict(record(4, 0, 1.0), loss=[1.0])]}),
+    frames({**GOOD_STEP, "run_id": "x" * 65}),
+    frames({**GOOD_STEP, "rejected": {"stale": -1}}),
+    frames({"type": "bogus", "run_id": "abc123"}),
+    frames({"type": "event", "run_id": "abc123", "seq": 1, "time": 0.0}),               # no text
+    frames({"type": "event", "run_id": "abc123", "seq": 1, "time": 0.0, "text": "x" * 3000}),
+    frames({"type": "end", "run_id": "abc123", "status": "exploded", "summary": []}),
+    frames({"type": "run", "run_id": "abc123", "header": {"peers": "three"}}),
+    frames({"type": "run", "run_id": "abc123", "header": {}, "peers": [{"rank": 99}]}),
+    frames({"type": "run", "run_id": "abc123", "header": {}, "events": [[1, 0.0]]}),
+])
+def test_invalid_telemetry_is_dropped(bad):
+    assert parse_message(bad) is None
+
+
+def test_valid_telemetry_is_cleaned_and_applied():
+    msg = parse_message(frames(dict(GOOD_STEP, records=[dict(record(4, 0, 1.5), loss=None)])))
+    assert msg is not None and msg["type"] == "step" and msg["records"][0]["loss"] is None
+    ev = parse_message(frames({"type": "event", "run_id": "abc123", "seq": 3, "time": 1.0, "text": "a\x1b[2Jb"}))
+    assert ev is not None and ev["text"] == "a?[2Jb"
+    state = ConsoleState(read_cores=False)
+    apply(state, msg)
+    apply(state, ev)
+    assert state.steps_done == 5 and state.rejected == {"stale": 2} and state.events[-1].text == "a?[2Jb"
+
+
+def test_a_subscriber_rebuilds_the_same_console_from_a_publisher():
+    source = a_state()
+    pub = TelemetryPublisher("tcp://127.0.0.1:*", source)
+    ctx = zmq.Context()
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, TOPIC)
+    sub.setsockopt(zmq.LINGER, 0)
+    sub.connect(pub.endpoint)
+    mirror = ConsoleState(read_cores=False)
+    try:
+        deadline = time.monotonic() + 10
+        got: list[dict] = []
+        while not any(m["type"] == "run" for m in got):  # slow joiner: repeat until subscribed
+            assert time.monotonic() < deadline, "no telemetry received"
+            pub.publish_info()
+            if sub.poll(100):
+                got.append(parse_message(sub.recv_multipart()))
+        pub.on_step(StepPlan(5, 0, 0.84, 0.05, 3.2e-4), [record(5, r, 1.0 + r) for r in range(3)])
+        source.on_event("checkpoint at step 6: x")
+        pub.on_event("checkpoint at step 6: x")
+        pub.publish_end("done", ["coteach: done after 6 steps"])
+        while got[-1] is None or got[-1]["type"] != "end":
+            assert sub.poll(5000), f"missing messages after {[m and m['type'] for m in got]}"
+            got.append(parse_message(sub.recv_multipart()))
+    finally:
+        pub.close()
+        sub.close()
+        ctx.term()
+    assert None not in got
+    for m in got:
+        apply(mirror, m)
+    text = text_of(mirror)
+    assert mirror.status == "done" and mirror.steps_done == 6
+    for part in ("run abc123", "runs/demo-1", "ring", "R 0.840", "checkpoint at step 6", "starting 3 peers"):
+        assert part in text, part
+    rows = [line.split() for line in text.splitlines() if line.split()[:1] in (["0"], ["1"], ["2"])]
+    assert [r[5] for r in rows] == ["1.0000", "2.0000", "3.0000"]
+    assert [r[3] for r in rows] == [cores_of(os.getpid())] * 3  # the publisher's cores
+
+
+def test_monitor_drops_bad_messages_and_ends_with_the_run(capsys):
+    from launcher.cli import main
+
+    ctx = zmq.Context()
+    pub = ctx.socket(zmq.PUB)
+    pub.setsockopt(zmq.LINGER, 0)
+    port = pub.bind_to_random_port("tcp://127.0.0.1")
+    result = {}
+    thread = threading.Thread(target=lambda: result.setdefault(
+        "rc", main(["monitor", "--connect", f"tcp://127.0.0.1:{port}", "--timeout", "20"])), daemon=True)
+    thread.start()
+    run = {"type": "run", "run_id": "abc123", "header": HEADER, "first_step": 0, "last_step": 10,
+           "steps_done": 0, "status": "running", "elapsed_s": 1.0, "incarnation": 0,
+           "peers": [{"rank": 0, "status": "running", "pid": 1, "host": "h", "device": "cpu", "core": "3"}],
+           "events": [[1, 0.0, "coordinator at somewhere"]]}
+    try:
+        deadline = time.monotonic() + 20
+        while thread.is_alive():
+            assert time.monotonic() < deadline, "monitor did not end"
+            pub.send_multipart([TOPIC, b"{garbage"])
+            pub.send_multipart(frames(run))
+            pub.send_multipart(frames({"run_id": "other", "step": 0, "records": [record(0, 0, 9.0)]}))
+            pub.send_multipart(frames(dict(GOOD_STEP, step=0, records=[record(0, 0, 0.75)])))
+            pub.send_multipart(frames({"type": "end", "run_id": "abc123", "status": "done",
+                                       "summary": ["coteach: done after 1 steps in 1.0 s"]}))
+            thread.join(0.2)
+    finally:
+        pub.close()
+        ctx.term()
+    out = capsys.readouterr().out
+    assert result["rc"] == 0
+    assert "step 1/10" in out and "p0=0.7500" in out and "p0=9.0" not in out  # the other run is ignored
+    assert "dropped 1 invalid telemetry message" in out and "coordinator at somewhere" in out
+    assert out.rstrip().endswith("coteach: done after 1 steps in 1.0 s")
+
+
+def test_monitor_gives_up_after_its_timeout(capsys):
+    from launcher.cli import main
+
+    with zmq.Context() as ctx, ctx.socket(zmq.ROUTER) as s:  # a free port nobody publishes on
+        port = s.bind_to_random_port("tcp://127.0.0.1")
+    assert main(["monitor", "--connect", f"tcp://127.0.0.1:{port}", "--timeout", "0.5"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no valid telemetry" in err[0]
+
+
+def test_a_bad_telemetry_address_is_one_line_and_leaves_no_run_folder(tmp_path, capsys):
+    from launcher.cli import main
+
+    run = tmp_path / "run"
+    assert main(["launch", "--runtime", "local", "--config", str(ROOT / "configs" / "toy.yaml"), "--run-dir", str(run),
+                 "--set", "runtime.telemetry_bind=bogus"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "runtime.telemetry_bind: cannot bind 'bogus'" in err[0]
+    assert not run.exists()
