@@ -76,6 +76,14 @@ def build_parser() -> argparse.ArgumentParser:
     infer_args(inf)
     inf.set_defaults(func=_cmd_infer)
 
+    ev = sub.add_parser("eval", help="score a checkpoint or an OpenCV baseline on a dataset with ground truth",
+                        description="AEPE, Fl-all, 1/3/5 px outliers, noc/occ, per sample; a rich table and "
+                                    "optionally JSON. --method evaluates OpenCV's classical methods instead.")
+    from launcher.evaluate import add_arguments as eval_args
+
+    eval_args(ev)
+    ev.set_defaults(func=_cmd_eval)
+
     exp = sub.add_parser("export", help="export a trained network as TorchScript or ONNX",
                          description="Export a checkpoint's network: two padded images in, the full-resolution "
                                      "forward flow out, traced for one input size.")
@@ -102,6 +110,12 @@ def build_parser() -> argparse.ArgumentParser:
     generate.add_argument("--force", action="store_true", help="replace the keys of an existing key folder")
     generate.set_defaults(func=_cmd_keys_generate)
     return parser
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from launcher.evaluate import evaluate
+
+    return evaluate(args)
 
 
 def _cmd_launch(args: argparse.Namespace) -> int:

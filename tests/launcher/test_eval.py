@@ -1,0 +1,85 @@
+"""`coteach eval`: the same numbers as a direct OpenCV + numpy computation; checkpoints; errors."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+DATA = Path(os.environ.get("COTEACH_DATA", ROOT.parent / "shared" / "data"))
+SMALL = ["--set", "model.channels=[8,16,24]", "--set", "model.decoder_channels=[16,16,16,8,8]",
+         "--set", "data.synthetic.height=32", "--set", "data.synthetic.width=48", "--set", "batch_size=2"]
+
+
+def coteach(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "launcher.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def _read_flo(path: Path) -> np.ndarray:
+    raw = np.fromfile(path, np.uint8)
+    assert raw[:4].view(np.float32)[0] == np.float32(202021.25)
+    w, h = raw[4:12].view(np.int32)
+    return raw[12:].view(np.float32).reshape(h, w, 2)
+
+
+def test_dis_on_middlebury_equals_a_direct_opencv_computation(tmp_path):
+    root = DATA / "middlebury"
+    if not (root / "other-gt-flow").is_dir():
+        pytest.skip(f"real Middlebury samples not found at {root} (set COTEACH_DATA)")
+    out = tmp_path / "dis.json"
+    p = coteach("eval", "--method", "dis", "--dataset", f"middlebury:{root}", "--json", str(out))
+    assert p.returncode == 0, p.stderr
+    result = json.loads(out.read_text())
+    assert result["dataset"] == "middlebury" and result["method"] == "dis"
+    got = {s["name"]: s["aepe"] for s in result["samples"]}
+    expected = {}
+    for seq in sorted(d.name for d in (root / "other-gt-flow").iterdir()):
+        a = cv2.imread(str(root / "other-data-gray" / seq / "frame10.png"), cv2.IMREAD_GRAYSCALE)
+        b = cv2.imread(str(root / "other-data-gray" / seq / "frame11.png"), cv2.IMREAD_GRAYSCALE)
+        flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(a, b, None)
+        gt = _read_flo(root / "other-gt-flow" / seq / "flow10.flo")
+        known = (np.abs(gt) < 1e9).all(axis=-1)
+        expected[seq] = float(np.linalg.norm(flow - gt, axis=-1)[known].mean())
+    assert got.keys() == expected.keys()
+    for seq in expected:
+        assert got[seq] == pytest.approx(expected[seq], rel=1e-6), seq
+    assert result["aepe"] == pytest.approx(np.mean(list(expected.values())), rel=1e-6)
+
+
+def test_checkpoint_on_synthetic_writes_every_key(tmp_path):
+    run = tmp_path / "run"
+    p = coteach("launch", "--runtime", "local", "--config", "configs/demo.yaml", "--steps", "2",
+                "--run-dir", str(run), "--no-live", "--set", "model.fmm=false", "--set", "model.cmm=false",
+                "--set", "model.output_level=2", "--set", "model.context=true", *SMALL)
+    assert p.returncode == 0, p.stderr
+    out = tmp_path / "eval.json"
+    p = coteach("eval", "--checkpoint", str(run), "--dataset", "synthetic", "--samples", "3", "--json", str(out))
+    assert p.returncode == 0, p.stderr
+    result = json.loads(out.read_text())
+    assert {"dataset", "method", "aepe", "fl_all", "samples", "metrics"} <= set(result)
+    assert len(result["samples"]) == 3 and all(np.isfinite(s["aepe"]) for s in result["samples"])
+    assert "aepe" in p.stdout and "synthetic_000" in p.stdout
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--method", "dis", "--dataset", "middlebury:/nonexistent/mb"], "/nonexistent/mb does not exist"),
+    (["--method", "dis", "--dataset", "imagenet:/x"], "unknown kind 'imagenet'"),
+    (["--checkpoint", "/nonexistent/run", "--dataset", "synthetic"], "/nonexistent/run"),
+])
+def test_eval_errors_are_one_line(args, message):
+    p = coteach("eval", *args)
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], p.stderr
+
+
+def test_eval_help():
+    p = coteach("eval", "--help", timeout=60)
+    assert p.returncode == 0 and "--dataset" in p.stdout
