@@ -39,6 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     launch.add_argument("--run-dir", help="run folder (default runs/<config>-<time>)")
     launch.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR")
     launch.add_argument("--no-live", action="store_true", help="plain log lines instead of the live console")
+    launch.add_argument("--tensorboard", action="store_true",
+                        help="also log every scalar to RUN/tensorboard (needs the tensorboard package)")
     launch.set_defaults(func=_cmd_launch)
 
     worker = sub.add_parser("worker", help="run one peer that joins a coordinator",

@@ -153,7 +153,8 @@ class RunView:
     sent to telemetry. On exit the live view stops (also on Ctrl-C or an error) and telemetry closes.
     """
 
-    def __init__(self, args: argparse.Namespace, header: dict[str, Any], telemetry=None):
+    def __init__(self, args: argparse.Namespace, header: dict[str, Any], telemetry=None,
+                 tensorboard_dir: Path | None = None):
         from launcher.console import ConsoleState, Fanout, LiveConsole
 
         self.state = ConsoleState(header=header)
@@ -163,7 +164,13 @@ class RunView:
             header["telemetry"] = telemetry.monitor_command
         self.live = LiveConsole(self.state) if (not getattr(args, "no_live", False) and sys.stdout.isatty()) else None
         shown: RunObserver = self.live if self.live is not None else PlainLog()
-        self.observer = Fanout([self.state, shown, self.telemetry])
+        self.tensorboard = None
+        if tensorboard_dir is not None:
+            from launcher.tensorboard import TensorBoardLog
+
+            self.tensorboard = TensorBoardLog(tensorboard_dir)
+            print(f"coteach: TensorBoard logs in {tensorboard_dir} (tensorboard --logdir {tensorboard_dir})")
+        self.observer = Fanout([self.state, shown, self.telemetry, self.tensorboard])
 
     def __enter__(self) -> "RunView":
         if self.telemetry is not None:
@@ -183,6 +190,8 @@ class RunView:
                 self.live.__exit__(*exc)
         finally:
             self._close_telemetry()
+            if self.tensorboard is not None:
+                self.tensorboard.close()
 
     def _close_telemetry(self) -> None:
         if self.telemetry is not None:
@@ -212,12 +221,17 @@ def _finish(view: RunView, result: RunResult, run_dir: Path, resume_cmd: str, ta
 
 
 def launch(args: argparse.Namespace) -> int:
+    if getattr(args, "tensorboard", False):
+        from launcher.tensorboard import require_tensorboard
+
+        require_tensorboard()  # before a run folder is made
     cfg, run_dir, resume, info, telemetry = open_run_with_telemetry(args)
     rt = cfg.run.runtime
     print(f"coteach: run folder {run_dir} (run {info.run_id}, task {cfg.task}, runtime {rt.kind}, "
           f"{rt.peers} peers, topology {rt.topology})", flush=True)
     resume_cmd = f"coteach launch --resume {run_dir}"
-    view = RunView(args, run_header(cfg, args, run_dir, info, rt.kind), telemetry)
+    view = RunView(args, run_header(cfg, args, run_dir, info, rt.kind), telemetry,
+                   run_dir / "tensorboard" if getattr(args, "tensorboard", False) else None)
     with view:
         task = cfg.entry.build(cfg.task_config, cfg.run)
         if rt.kind == "local":
@@ -248,7 +262,8 @@ def coordinate(args: argparse.Namespace) -> int:
     print(f"coteach: run folder {run_dir} (run {info.run_id}, task {cfg.task}, coordinator only, "
           f"{rt.peers} peers, topology {rt.topology}, CURVE {'on' if rt.curve else 'off'})", flush=True)
     resume_cmd = f"coteach coordinator --resume {run_dir} --bind {args.bind}"
-    view = RunView(args, run_header(cfg, args, run_dir, info, "coordinator"), telemetry)
+    view = RunView(args, run_header(cfg, args, run_dir, info, "coordinator"), telemetry,
+                   run_dir / "tensorboard" if getattr(args, "tensorboard", False) else None)
     with view:
         task = cfg.entry.build(cfg.task_config, cfg.run)
         result = view.run(lambda: launch_distributed(cfg, task, run_dir, info, steps=args.steps, resume=resume,

@@ -68,3 +68,18 @@ def test_bad_yaml_file(tmp_path):
 def test_help(sub):
     p = coteach(sub, "--help", timeout=60)
     assert p.returncode == 0 and "usage" in p.stdout
+
+
+def test_tensorboard_logging(tmp_path):
+    pytest.importorskip("tensorboard", reason="the optional tensorboard package is not installed")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run = tmp_path / "tb"
+    p = coteach("launch", "--runtime", "local", "--config", "configs/demo.yaml", "--steps", "2",
+                "--run-dir", str(run), "--no-live", "--tensorboard", *SMALL)
+    assert p.returncode == 0, p.stderr
+    acc = EventAccumulator(str(run / "tensorboard"))
+    acc.Reload()
+    tags = acc.Tags()["scalars"]
+    assert {"peer0/loss", "peer1/loss_ph", "schedule/R"} <= set(tags)
+    assert [e.step for e in acc.Scalars("peer0/loss")] == [1, 2]
