@@ -130,6 +130,8 @@ def summary(result: RunResult, run_dir: Path, resume_cmd: str, task: str,
         if task == "flow":
             lines.append(f"  run inference: coteach infer --checkpoint {result.checkpoint} FRAME1 FRAME2 "
                          f"--out {run_dir / 'infer'}   (or a folder of frames, or a video)")
+            lines.append(f"  evaluate: coteach eval --checkpoint {result.checkpoint} --dataset synthetic "
+                         f"(or middlebury, sintel-clean, kitti2012, ...)")
     lines.append(f"  plots: coteach plot {run_dir}")
     if result.interrupted:
         lines.append(f"  resume with: {resume_cmd}")
