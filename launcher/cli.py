@@ -3,6 +3,7 @@ shows the traceback)."""
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -41,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     launch.add_argument("--no-live", action="store_true", help="plain log lines instead of the live console")
     launch.add_argument("--tensorboard", action="store_true",
                         help="also log every scalar to RUN/tensorboard (needs the tensorboard package)")
-    launch.set_defaults(func=_cmd_launch)
+    launch.set_defaults(func=_lazy("launcher.launch", "launch"))
 
     worker = sub.add_parser("worker", help="run one peer that joins a coordinator",
                             description="Run one peer process that joins a coordinator (any host).")
@@ -60,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     coord.add_argument("--run-dir", help="run folder (default runs/<config>-<time>)")
     coord.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR")
     coord.add_argument("--no-live", action="store_true", help="plain log lines instead of the live console")
-    coord.set_defaults(func=_cmd_coordinator)
+    coord.set_defaults(func=_lazy("launcher.launch", "coordinate"))
 
     mon = sub.add_parser("monitor", help="watch a run's live console from anywhere (its telemetry)",
                          description="Show the live console of a run that publishes telemetry "
@@ -68,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     from launcher.monitor import add_arguments as monitor_args
 
     monitor_args(mon)
-    mon.set_defaults(func=_cmd_monitor)
+    mon.set_defaults(func=_lazy("launcher.monitor", "monitor"))
 
     inf = sub.add_parser("infer", help="run a trained network on image pairs, folders of frames or videos",
                          description="Write .flo (or KITTI PNG) flow and a colour-coded PNG per pair of frames, "
@@ -76,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     from launcher.infer import add_arguments as infer_args
 
     infer_args(inf)
-    inf.set_defaults(func=_cmd_infer)
+    inf.set_defaults(func=_lazy("launcher.infer", "infer"))
 
     ev = sub.add_parser("eval", help="score a checkpoint or an OpenCV baseline on a dataset with ground truth",
                         description="AEPE, Fl-all, 1/3/5 px outliers, noc/occ, per sample; a rich table and "
@@ -84,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     from launcher.evaluate import add_arguments as eval_args
 
     eval_args(ev)
-    ev.set_defaults(func=_cmd_eval)
+    ev.set_defaults(func=_lazy("launcher.evaluate", "evaluate"))
 
     exp = sub.add_parser("export", help="export a trained network as TorchScript or ONNX",
                          description="Export a checkpoint's network: two padded images in, the full-resolution "
@@ -92,14 +93,14 @@ def build_parser() -> argparse.ArgumentParser:
     from launcher.export import add_arguments as export_args
 
     export_args(exp)
-    exp.set_defaults(func=_cmd_export)
+    exp.set_defaults(func=_lazy("launcher.export", "export"))
 
     plot = sub.add_parser("plot", help="PNG plots of a run's metrics (losses, schedule, occlusion, disagreement)",
                           description="Plot a run's metrics.jsonl over steps, one line per peer.")
     from launcher.plot import add_arguments as plot_args
 
     plot_args(plot)
-    plot.set_defaults(func=_cmd_plot)
+    plot.set_defaults(func=_lazy("launcher.plot", "plot"))
 
     keys = sub.add_parser("keys", help="CURVE keys for runs across hosts",
                           description="CURVE key pairs and the allow-list (runtime.curve, runtime.keys_dir).")
@@ -114,46 +115,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _cmd_eval(args: argparse.Namespace) -> int:
-    from launcher.evaluate import evaluate
+def _lazy(module: str, name: str):
+    """A command that imports its module only when it runs (keeps `coteach --help` quick)."""
 
-    return evaluate(args)
+    def run(args: argparse.Namespace) -> int:
+        return getattr(importlib.import_module(module), name)(args)
 
-
-def _cmd_launch(args: argparse.Namespace) -> int:
-    from launcher.launch import launch
-
-    return launch(args)
-
-
-def _cmd_coordinator(args: argparse.Namespace) -> int:
-    from launcher.launch import coordinate
-
-    return coordinate(args)
-
-
-def _cmd_monitor(args: argparse.Namespace) -> int:
-    from launcher.monitor import monitor
-
-    return monitor(args)
-
-
-def _cmd_infer(args: argparse.Namespace) -> int:
-    from launcher.infer import infer
-
-    return infer(args)
-
-
-def _cmd_export(args: argparse.Namespace) -> int:
-    from launcher.export import export
-
-    return export(args)
-
-
-def _cmd_plot(args: argparse.Namespace) -> int:
-    from launcher.plot import plot
-
-    return plot(args)
+    return run
 
 
 def _cmd_keys_generate(args: argparse.Namespace) -> int:
