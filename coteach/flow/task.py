@@ -35,7 +35,8 @@ class FlowConfig:
         h, w = self.data.size
         if h % multiple or w % multiple:
             raise ConfigError(
-                f"data.synthetic.height/width: {h}x{w} must be multiples of {multiple} for a model with "
+                f"data: the training size {h}x{w} (data.synthetic.height/width, or data.crop) must be "
+                f"multiples of {multiple} for a model with "
                 f"{len(self.model.channels)} levels (model.channels)")
 
 
