@@ -59,6 +59,18 @@ def test_corrupt_checkpoint_is_refused(tmp_path):
 
 def test_self_topology_each_peer_learns_from_itself(tmp_path):
     rt = _runtime(tmp_path, toy_run(topology="self"))
+    offered, received = {}, {}
+    for rank, peer in enumerate(rt.peers):
+        def spy_teach(*a, _r=rank, _t=peer.teach):
+            offered[_r] = _t(*a)
+            return offered[_r]
+
+        def spy_learn(maps, plan, _r=rank, _l=peer.learn):
+            received[_r] = maps
+            return _l(maps, plan)
+
+        peer.teach, peer.learn = spy_teach, spy_learn
     rt.train(steps=3)
+    assert received[0] is offered[0] and received[1] is offered[1]
     recs = read_metrics(tmp_path / "run" / "metrics.jsonl")
     assert all(np.isfinite(r["loss"]) for r in recs)
