@@ -10,12 +10,29 @@ A config file is YAML::
     model: {...}          # the task's own sections (for flow: model, loss, data, augment, optim)
 
 :func:`load_config` validates everything at load time and raises ConfigError naming the key.
+
+A config may instead be a recipe of **stages** run one after the other (the paper's pre-train then
+fine-tune)::
+
+    stages:
+      - name: pretrain
+        data: {kind: kitti-raw}
+        schedule: {epochs: 100}
+      - name: finetune
+        data: {kind: kitti2015-mv}
+        schedule: {epochs: 50, lr: 0.00005}
+
+Each stage is the file's top-level sections with the stage's sections merged over them (key by key);
+a stage after the first starts from the previous stage's networks (``init_from``, weights only)
+unless it sets ``init_from`` itself. ``--set a.b=c`` applies to every stage, ``--set
+stages.NAME.a.b=c`` to one. :func:`load_stages` resolves them; ``coteach launch`` runs them in turn.
 """
 from __future__ import annotations
 
 import dataclasses
 import hashlib
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import yaml
@@ -88,5 +105,81 @@ def config_from_mapping(data: Mapping[str, Any]) -> Config:
 def load_config(path: str | None, overrides: Sequence[str] = ()) -> Config:
     """Read ``path`` (or only defaults when None), apply ``--set`` overrides, validate."""
     data = read_yaml(path) if path else {}
+    if STAGES_KEY in data:
+        names = ", ".join(str(st.get("name")) for st in data[STAGES_KEY] if isinstance(st, dict))
+        raise ConfigError(f"{path}: a recipe of stages ({names}); `coteach launch --config {path}` runs "
+                          f"them in turn (load them with coteach.config.load_stages)")
     apply_overrides(data, overrides)
     return config_from_mapping(data)
+
+
+STAGES_KEY = "stages"
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage of a staged recipe: its name, its folder name and its resolved config."""
+
+    index: int
+    name: str
+    config: Config
+
+    @property
+    def folder(self) -> str:
+        return stage_folder(self.index, self.name)
+
+
+def stage_folder(index: int, name: str) -> str:
+    """The stage's run folder inside the recipe's run folder, e.g. ``stage1-pretrain``."""
+    return f"stage{index + 1}-{name}"
+
+
+def is_staged(path: str) -> bool:
+    return STAGES_KEY in read_yaml(path)
+
+
+def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def load_stages(path: str, overrides: Sequence[str] = (), run_dir: str | None = None) -> list[Stage]:
+    """The stages of the recipe ``path`` (see the module docstring); ``run_dir``: where the recipe runs,
+    so that each stage after the first starts from ``run_dir/<previous stage folder>``."""
+    data = read_yaml(path)
+    raw = data.pop(STAGES_KEY, None)
+    if not isinstance(raw, list) or not raw or not all(isinstance(st, dict) for st in raw):
+        raise ConfigError(f"{path}: stages: expected a non-empty list of mappings, each with a name")
+    names = [st.get("name") for st in raw]
+    for name in names:
+        if not isinstance(name, str) or not name.replace("-", "").replace("_", "").isalnum():
+            raise ConfigError(f"{path}: stages: every stage needs a name of letters, digits, - or _ "
+                              f"(got {name!r})")
+    if len(set(names)) != len(names):
+        raise ConfigError(f"{path}: stages: names must differ, got {names}")
+    common = [o for o in overrides if not o.startswith(STAGES_KEY + ".")]
+    per_stage: dict[str, list[str]] = {n: [] for n in names}
+    for item in overrides:
+        if item.startswith(STAGES_KEY + "."):
+            name, _, rest = item[len(STAGES_KEY) + 1:].partition(".")
+            if name not in per_stage or not rest:
+                raise ConfigError(f"--set {item!r}: expected stages.NAME.section.key=value with NAME one of "
+                                  f"{', '.join(names)}")
+            per_stage[name].append(rest)
+    stages = []
+    for index, st in enumerate(raw):
+        name = st["name"]
+        mapping = _merge(data, {k: v for k, v in st.items() if k != "name"})
+        apply_overrides(mapping, common + per_stage[name])
+        if index > 0 and run_dir is not None and not mapping.get("init_from"):
+            mapping["init_from"] = str(Path(run_dir) / stage_folder(index - 1, names[index - 1]))
+        try:
+            stages.append(Stage(index, name, config_from_mapping(mapping)))
+        except ConfigError as exc:
+            raise ConfigError(f"stage {name!r}: {exc}") from None
+    return stages

@@ -50,8 +50,8 @@ class PlainLog(RunObserver):
         print(f"[event] {text}", file=self.stream, flush=True)
 
 
-def resolve_config(args: argparse.Namespace) -> tuple[Config, Path, bool]:
-    """The config of this launch and its run folder; with --resume, the run's own config."""
+def command_line_overrides(args: argparse.Namespace) -> list[str]:
+    """``--set`` items plus what ``--peers``, ``--topology`` and ``--runtime`` stand for."""
     overrides = list(args.overrides)
     if getattr(args, "peers", None) is not None:
         overrides.append(f"runtime.peers={args.peers}")
@@ -59,6 +59,12 @@ def resolve_config(args: argparse.Namespace) -> tuple[Config, Path, bool]:
         overrides.append(f"runtime.topology={args.topology}")
     if getattr(args, "runtime", None):
         overrides.append(f"runtime.kind={args.runtime}")
+    return overrides
+
+
+def resolve_config(args: argparse.Namespace) -> tuple[Config, Path, bool]:
+    """The config of this launch and its run folder; with --resume, the run's own config."""
+    overrides = command_line_overrides(args)
     if args.resume:
         info, cfg_path = open_run_dir(args.resume)
         cfg = load_config(str(cfg_path), overrides)
@@ -95,9 +101,11 @@ def make_run_dir(cfg: Config, run_dir: Path, resume: bool) -> RunInfo:
 
 
 def open_run_with_telemetry(args: argparse.Namespace):
-    """Resolve the config, bind ``runtime.telemetry_bind`` (if set) and create (or, with --resume, open)
-    the run folder; binding first, a bad address leaves no run folder behind."""
+    """Resolve the config, build the task (which opens its dataset), bind ``runtime.telemetry_bind`` (if
+    set) and create (or, with --resume, open) the run folder: a missing dataset or a bad address leaves
+    no run folder behind."""
     cfg, run_dir, resume = check_run(args)
+    task = cfg.entry.build(cfg.task_config, cfg.run)
     telemetry = None
     if cfg.run.runtime.telemetry_bind:
         from launcher.telemetry import TelemetryPublisher
@@ -109,7 +117,7 @@ def open_run_with_telemetry(args: argparse.Namespace):
         if telemetry is not None:
             telemetry.close()
         raise
-    return cfg, run_dir, resume, info, telemetry
+    return cfg, run_dir, resume, info, telemetry, task
 
 
 def summary(result: RunResult, run_dir: Path, resume_cmd: str, task: str,
@@ -227,15 +235,32 @@ def launch(args: argparse.Namespace) -> int:
         from launcher.tensorboard import require_tensorboard
 
         require_tensorboard()  # before a run folder is made
-    cfg, run_dir, resume, info, telemetry = open_run_with_telemetry(args)
+    if _staged(args):
+        from launcher.stages import launch_stages
+
+        return launch_stages(args)
+    cfg, run_dir, resume, info, telemetry, task = open_run_with_telemetry(args)
+    return train_run(args, cfg, task, run_dir, info, resume, telemetry, f"coteach launch --resume {run_dir}")
+
+
+def _staged(args: argparse.Namespace) -> bool:
+    from coteach.config import is_staged
+    from launcher.stages import STAGES_FILE
+
+    if args.resume:
+        return (Path(args.resume) / STAGES_FILE).is_file()
+    return bool(args.config) and is_staged(args.config)
+
+
+def train_run(args: argparse.Namespace, cfg: Config, task, run_dir: Path, info: RunInfo, resume: bool,
+              telemetry, resume_cmd: str) -> int:
+    """Run one run folder's training under the console; prints the summary, returns the exit status."""
     rt = cfg.run.runtime
     print(f"coteach: run folder {run_dir} (run {info.run_id}, task {cfg.task}, runtime {rt.kind}, "
           f"{rt.peers} peers, topology {rt.topology})", flush=True)
-    resume_cmd = f"coteach launch --resume {run_dir}"
     view = RunView(args, run_header(cfg, args, run_dir, info, rt.kind), telemetry,
                    run_dir / "tensorboard" if getattr(args, "tensorboard", False) else None)
     with view:
-        task = cfg.entry.build(cfg.task_config, cfg.run)
         if rt.kind == "local":
             from launcher.console import hostname
 
@@ -259,7 +284,7 @@ def coordinate(args: argparse.Namespace) -> int:
     """``coteach coordinator``: the coordinator alone; peers join with ``coteach worker --connect``."""
     from launcher.distributed import launch_distributed
 
-    cfg, run_dir, resume, info, telemetry = open_run_with_telemetry(args)
+    cfg, run_dir, resume, info, telemetry, task = open_run_with_telemetry(args)
     rt = cfg.run.runtime
     print(f"coteach: run folder {run_dir} (run {info.run_id}, task {cfg.task}, coordinator only, "
           f"{rt.peers} peers, topology {rt.topology}, CURVE {'on' if rt.curve else 'off'})", flush=True)
@@ -267,7 +292,6 @@ def coordinate(args: argparse.Namespace) -> int:
     view = RunView(args, run_header(cfg, args, run_dir, info, "coordinator"), telemetry,
                    run_dir / "tensorboard" if getattr(args, "tensorboard", False) else None)
     with view:
-        task = cfg.entry.build(cfg.task_config, cfg.run)
         result = view.run(lambda: launch_distributed(cfg, task, run_dir, info, steps=args.steps, resume=resume,
                                                      observer=view.observer, local_peers=False, bind=args.bind,
                                                      telemetry=view.telemetry))

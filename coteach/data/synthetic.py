@@ -17,13 +17,21 @@ Ground truth, for every frame-1 pixel ``p`` with topmost layer ``k``:
 The backward quantities (``flow_backward``, ``occlusion_backward``, on frame 2) are given too, so a
 test can feed the GT backward flow to the range-map occlusion.
 
-Everything is deterministic from ``(cfg.seed, index)`` (``np.random.default_rng([seed, index])``).
+Textures (``texture``): ``noise`` (procedural multi-scale colour noise with soft blobs, the default) or
+``images``: a random crop, at a random zoom, of an image from the folder ``texture_root`` (for example
+frames of one's own footage), with a random colour gain per layer, so the pairs carry real image
+statistics. The folder's images are read once per process (in sorted name order).
+
+Everything is deterministic from ``(cfg.seed, index)`` (``np.random.default_rng([seed, index])``) and,
+with ``texture: images``, the folder's contents.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal, Optional
 
 import cv2
 import numpy as np
@@ -44,13 +52,17 @@ class SyntheticConfig:
                                                   help="foreground scale change")
     background_motion: float = field_with(4.0, bounds=(0.0, None),
                                           help="background displacement, about this many px at most")
-    texture: Literal["noise"] = "noise"
+    texture: Literal["noise", "images"] = "noise"
+    texture_root: Optional[str] = field_with(None, help="texture: images - a folder of images to crop from")
     seed: int = 0
 
     def validate(self) -> None:
         lo_hi = self.scale_range
         if len(lo_hi) != 2 or lo_hi[0] > lo_hi[1]:
             raise ConfigError(f"scale_range: expected [low, high] with low <= high, got {list(lo_hi)}")
+        if self.texture == "images" and not self.texture_root:
+            raise ConfigError("texture_root: texture 'images' needs texture_root, a folder of images "
+                              "(for example ../shared/data/frames)")
 
 
 @dataclass(frozen=True)
@@ -145,6 +157,46 @@ def _noise_textures(rng: np.random.Generator, n: int, h: int, w: int) -> np.ndar
     return np.ascontiguousarray(np.clip(tex, 0.0, 1.0).transpose(2, 0, 1, 3))
 
 
+@lru_cache(maxsize=4)
+def texture_images(root: str) -> tuple[np.ndarray, ...]:
+    """The images under ``root`` (recursively, sorted by path) as float32 RGB ``[H, W, 3]`` in [0, 1].
+
+    Raises :class:`~coteach.data.base.DatasetError` naming the folder when it holds no readable image.
+    """
+    from coteach.data.base import IMAGE_EXTENSIONS, DatasetError
+    from coteach.data.formats import read_image
+
+    folder = Path(root)
+    if not folder.is_dir():
+        raise DatasetError(f"{folder}: texture_root is not a folder (data.synthetic.texture_root should "
+                           f"name a folder of .png/.jpg images to take textures from)")
+    files = sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMAGE_EXTENSIONS and p.is_file())
+    if not files:
+        raise DatasetError(f"{folder}: no images for texture_root (expected .png/.jpg files, searched "
+                           f"recursively)")
+    return tuple(read_image(f).astype(np.float32) / 255.0 for f in files)
+
+
+def _image_textures(rng: np.random.Generator, n: int, h: int, w: int, root: str) -> np.ndarray:
+    """``n`` textures cropped from the images of ``root`` at random zooms and gains, float32 [n, H, W, 3]."""
+    images = texture_images(root)
+    out = np.empty((n, h, w, 3), np.float32)
+    for k in range(n):
+        img = images[int(rng.integers(len(images)))]
+        ih, iw = img.shape[:2]
+        cover = max(h / ih, w / iw)
+        zoom = max(cover, rng.uniform(0.35, 1.0))           # 0.35-1x of the image, never below the crop
+        ch, cw = min(ih, int(math.ceil(h / zoom))), min(iw, int(math.ceil(w / zoom)))
+        y, x = int(rng.integers(0, ih - ch + 1)), int(rng.integers(0, iw - cw + 1))
+        crop = cv2.resize(img[y:y + ch, x:x + cw], (w, h), interpolation=cv2.INTER_AREA
+                          if zoom < 1 else cv2.INTER_LINEAR)
+        if rng.random() < 0.5:
+            crop = crop[:, ::-1]
+        gain = rng.uniform(0.8, 1.2, 3).astype(np.float32)
+        out[k] = np.clip(crop * gain, 0.0, 1.0)
+    return out
+
+
 def _make_layers(cfg: SyntheticConfig, rng: np.random.Generator) -> list[_Layer]:
     h, w = cfg.height, cfg.width
     layers = []
@@ -195,7 +247,11 @@ def make_sample(cfg: SyntheticConfig, index: int) -> SyntheticSample:
     h, w = cfg.height, cfg.width
     rng = np.random.default_rng([cfg.seed, index])
     layers = _make_layers(cfg, rng)
-    textures = _noise_textures(rng, len(layers), h, w)               # [L+1, H, W, 3]
+    if cfg.texture == "images":
+        assert cfg.texture_root is not None
+        textures = _image_textures(rng, len(layers), h, w, cfg.texture_root)   # [L+1, H, W, 3]
+    else:
+        textures = _noise_textures(rng, len(layers), h, w)
     gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
 
     # frame 1: the textures in place; top1 = index of the topmost layer at each pixel

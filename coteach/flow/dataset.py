@@ -3,12 +3,18 @@
 - ``synthetic`` (the embedded default): pairs rendered on demand from ``(data.synthetic.seed, index)``;
   nothing is stored, and the held-out validation pairs use indices from :data:`VALIDATION_OFFSET` on,
   which training never reaches (training indices are ``0 .. data.samples - 1``);
-- ``frames``: one's own footage, a folder of frames (``data.root``; every consecutive pair of a
-  sequence is a sample, see :mod:`coteach.data.frames`);
-- ``video``: consecutive frames of a video file (``data.root``), read with OpenCV.
+- ``frames`` / ``video``: one's own footage, a folder of frames or a video file (``data.root``; every
+  consecutive pair is a sample, see :mod:`coteach.data.frames`);
+- a benchmark's frames, unlabelled (its ground truth is never used for training): ``kitti-raw`` (KITTI
+  raw drives), ``kitti2012-mv`` / ``kitti2015-mv`` (the multi-view extension), ``kitti2012`` /
+  ``kitti2015`` (the flow pairs), ``sintel-raw`` (the movie's frames), ``sintel`` (the training or test
+  set, ``data.sintel_pass``), ``flyingchairs``. ``data.root`` defaults to the dataset's folder under
+  ``$COTEACH_DATA`` (or ../shared/data); the readers are coteach/data/readers.py.
 
-Real frames are scaled so that they cover ``data.crop`` (keeping the aspect ratio), then cropped at a
-random position drawn from the coordinator's per-step rng, so every peer gets the same crop.
+Real frames are first resized to ``data.resize`` when given (ARFlow's KITTI recipe: 256x832), then, when
+``data.crop`` is given, scaled to cover the crop (keeping the aspect ratio) and cropped at a random
+position drawn from the coordinator's per-step rng (ARFlow's Sintel recipe: 384x832), so every peer gets
+the same pair. ``data.skip_bad`` skips unreadable samples with a counted warning instead of stopping.
 """
 from __future__ import annotations
 
@@ -23,32 +29,56 @@ from coteach.runtime.config import ConfigError, field_with
 
 VALIDATION_OFFSET = 10_000_000
 
+DataKind = Literal["synthetic", "frames", "video", "kitti-raw", "kitti2012-mv", "kitti2015-mv", "kitti2012",
+                   "kitti2015", "sintel-raw", "sintel", "flyingchairs"]
+
 
 @dataclass(frozen=True)
 class DataConfig:
-    kind: Literal["synthetic", "frames", "video"] = "synthetic"
+    kind: DataKind = "synthetic"
     samples: int = field_with(10000, bounds=(1, VALIDATION_OFFSET), help="distinct synthetic training pairs")
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
-    root: Optional[str] = None
-    crop: Optional[tuple[int, ...]] = None
+    root: Optional[str] = field_with(None, help="dataset folder or video file (default: the kind's folder "
+                                                "under $COTEACH_DATA)")
+    resize: Optional[tuple[int, ...]] = field_with(None, help="[height, width] every frame is resized to")
+    crop: Optional[tuple[int, ...]] = field_with(None, help="[height, width] random training crop")
+    sintel_pass: Literal["clean", "final", "both"] = field_with("clean", help="kind sintel: which pass(es)")
+    split: Literal["training", "testing"] = field_with("training", help="kitti*/sintel: which split's frames")
+    skip_bad: bool = field_with(False, help="skip unreadable samples with a counted warning")
 
     def validate(self) -> None:
         if self.kind == "synthetic":
             return
-        if not self.root:
-            raise ConfigError(f"data.root: kind {self.kind!r} needs data.root "
-                              f"({'a folder of frames' if self.kind == 'frames' else 'a video file'})")
-        if self.crop is None or len(self.crop) != 2 or min(self.crop) < 8:
-            raise ConfigError(f"data.crop: kind {self.kind!r} needs the training size as [height, width], "
-                              f"got {None if self.crop is None else list(self.crop)}")
+        if self.kind == "video" and not self.root:
+            raise ConfigError("data.root: kind 'video' needs data.root, the video file")
+        for name in ("resize", "crop"):
+            value = getattr(self, name)
+            if value is not None and (len(value) != 2 or min(value) < 8):
+                raise ConfigError(f"data.{name}: expected [height, width], each at least 8, got {list(value)}")
+        if self.crop is None and self.resize is None:
+            raise ConfigError(f"data.crop: kind {self.kind!r} needs the training size, as data.crop "
+                              f"[height, width] (random crops) and/or data.resize [height, width]")
+        if self.crop is not None and self.resize is not None and (
+                self.crop[0] > self.resize[0] or self.crop[1] > self.resize[1]):
+            raise ConfigError(f"data.crop: {list(self.crop)} is larger than data.resize {list(self.resize)}")
 
     @property
     def size(self) -> tuple[int, int]:
         """(height, width) of the training pairs."""
         if self.kind == "synthetic":
             return self.synthetic.height, self.synthetic.width
-        assert self.crop is not None
-        return int(self.crop[0]), int(self.crop[1])
+        size = self.crop if self.crop is not None else self.resize
+        assert size is not None
+        return int(size[0]), int(size[1])
+
+
+def resize_pair(img1: np.ndarray, img2: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Both frames resized to ``size`` (height, width): area filter when shrinking, bilinear otherwise."""
+    h, w = size
+    if img1.shape[:2] == (h, w):
+        return img1, img2
+    interp = cv2.INTER_AREA if img1.shape[0] * img1.shape[1] > h * w else cv2.INTER_LINEAR
+    return (cv2.resize(img1, (w, h), interpolation=interp), cv2.resize(img2, (w, h), interpolation=interp))
 
 
 def random_crop(img1: np.ndarray, img2: np.ndarray, size: tuple[int, int],
@@ -67,20 +97,43 @@ def random_crop(img1: np.ndarray, img2: np.ndarray, size: tuple[int, int],
     return (np.ascontiguousarray(img1[y:y + h, x:x + w]), np.ascontiguousarray(img2[y:y + h, x:x + w]))
 
 
+def open_frames(cfg: DataConfig):
+    """The unlabelled reader of ``cfg.kind`` (a DatasetError names a missing folder or a wrong layout)."""
+    from coteach.data import readers
+
+    options: dict = {"skip_bad": cfg.skip_bad}
+    if cfg.kind.startswith("kitti20"):
+        options["split"] = cfg.split
+    elif cfg.kind == "sintel":
+        options["split"] = "test" if cfg.split == "testing" else "training"
+        if cfg.sintel_pass == "both":
+            return Concatenated([readers.open_dataset("sintel", cfg.root, pass_name=p, **options)
+                                 for p in ("clean", "final")])
+        options["pass_name"] = cfg.sintel_pass
+    return readers.open_dataset(cfg.kind, cfg.root, **options)
+
+
+class Concatenated:
+    """Several readers as one indexable list of samples (e.g. Sintel's clean and final passes)."""
+
+    def __init__(self, parts: list):
+        self.parts = parts
+        self.offsets = np.cumsum([0] + [len(p) for p in parts])
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def __getitem__(self, index: int):
+        part = int(np.searchsorted(self.offsets, index, side="right")) - 1
+        return self.parts[part][index - int(self.offsets[part])]
+
+
 class TrainingPairs:
     """Indexable training pairs: ``training_pair(i, rng) -> (img1, img2)`` uint8 ``[H,W,3]``."""
 
     def __init__(self, cfg: DataConfig):
         self.cfg = cfg
-        self.frames = None
-        if cfg.kind == "frames":
-            from coteach.data.frames import FrameFolder
-
-            self.frames = FrameFolder(cfg.root)
-        elif cfg.kind == "video":
-            from coteach.data.frames import VideoFile
-
-            self.frames = VideoFile(cfg.root)
+        self.frames = None if cfg.kind == "synthetic" else open_frames(cfg)
 
     def __len__(self) -> int:
         return self.cfg.samples if self.frames is None else len(self.frames)
@@ -90,7 +143,12 @@ class TrainingPairs:
             s = make_sample(self.cfg.synthetic, index)
             return s.img1, s.img2
         sample = self.frames[index]
-        return random_crop(sample.img1, sample.img2, self.cfg.size, rng)
+        img1, img2 = sample.img1, sample.img2
+        if self.cfg.resize is not None:
+            img1, img2 = resize_pair(img1, img2, (int(self.cfg.resize[0]), int(self.cfg.resize[1])))
+        if self.cfg.crop is not None:
+            img1, img2 = random_crop(img1, img2, self.cfg.size, rng)
+        return img1, img2
 
 
 def validation_samples(cfg: DataConfig, count: int) -> list[SyntheticSample]:

@@ -171,3 +171,6 @@ class FlowPeer:
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
+
+    def load_weights(self, state: Mapping[str, Any]) -> None:
+        self.model.load_state_dict(state["model"])

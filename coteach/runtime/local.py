@@ -28,6 +28,7 @@ from coteach.runtime.run_config import RunConfig, peer_seed
 from coteach.runtime.sampler import StepSource
 from coteach.runtime.schedule import StepPlan, plan_step
 from coteach.runtime.task import Task, TaskPeer
+from coteach.runtime.warm_start import warm_start
 from coteach.runtime.topology import route
 
 
@@ -79,6 +80,9 @@ class LocalRuntime:
         rt = run.runtime
         make = peer_factory or (lambda r: task.make_peer(r, peer_seed(run.seed, r), rt.device))
         self.peers: list[TaskPeer] = [make(r) for r in range(rt.peers)]
+        if run.init_from:
+            for rank, peer in enumerate(self.peers):
+                warm_start(peer, run.init_from, rank)
         self.source = StepSource(task, run.seed, run.batch_size, run.schedule.epoch_size)
         self._stop_requested = False
 

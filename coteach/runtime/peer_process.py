@@ -36,6 +36,7 @@ from coteach.runtime.checkpoint import CheckpointError, load_state, save_state
 from coteach.runtime.run_config import RunConfig, peer_seed
 from coteach.runtime.sockets import CurveKeys, peer_socket
 from coteach.runtime.task import ArraySpec, Task, TaskPeer
+from coteach.runtime.warm_start import warm_start
 
 TaskBuilder = Callable[[str], tuple[Task, RunConfig]]
 
@@ -200,6 +201,8 @@ class PeerProcess:
         if rt.device == "cuda":
             device = f"cuda:{self.rank % max(1, torch.cuda.device_count())}"
         self.peer = self.task.make_peer(self.rank, peer_seed(self.run.seed, self.rank), device)
+        if self.run.init_from:
+            warm_start(self.peer, self.run.init_from, self.rank)
         print(f"coteach peer {self.rank}: pid {os.getpid()} core {core} device {device}", file=sys.stderr, flush=True)
         return msg
 

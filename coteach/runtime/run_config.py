@@ -67,6 +67,8 @@ class RunConfig:
     batch_size: int = field_with(4, bounds=(1, 4096))
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    init_from: Optional[str] = field_with(None, help="a run folder whose networks this run starts from "
+                                                      "(weights only; see coteach/runtime/warm_start.py)")
 
 
 def peer_seed(seed: int, rank: int) -> int:

@@ -63,6 +63,9 @@ class TaskPeer(Protocol):
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         ...
 
+    def load_weights(self, state: Mapping[str, Any]) -> None:
+        """The network part of a :meth:`state_dict` only (a warm start: the optimiser starts afresh)."""
+
 
 class Task(Protocol):
     """A co-teaching task: data, augmentation parameters, peers and the exchanged maps."""

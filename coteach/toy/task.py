@@ -77,6 +77,10 @@ class ToyPeer:
             self.weight.copy_(state["weight"])
         self.optimizer.load_state_dict(state["optimizer"])
 
+    def load_weights(self, state: Mapping[str, Any]) -> None:
+        with torch.no_grad():
+            self.weight.copy_(state["weight"])
+
 
 class ToyTask:
     name = "toy"

@@ -56,8 +56,10 @@ def test_video_file_gives_consecutive_pairs(tmp_path):
 
 
 @pytest.mark.parametrize("data, message", [
-    ({"kind": "frames", "crop": [32, 48]}, "data.root"),
+    ({"kind": "video", "crop": [32, 48]}, "data.root"),
     ({"kind": "frames", "root": "/x"}, "data.crop"),
+    ({"kind": "kitti-raw", "resize": [32], "crop": [32, 48]}, r"data.resize: expected \[height, width\]"),
+    ({"kind": "kitti-raw", "resize": [32, 40], "crop": [32, 48]}, "larger than data.resize"),
 ])
 def test_config_errors(data, message):
     with pytest.raises(ConfigError, match=message):

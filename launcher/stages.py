@@ -1,0 +1,98 @@
+"""``coteach launch`` of a staged recipe (``stages:`` in the config, see coteach/config.py).
+
+The recipe's run folder ``RUN/`` holds ``stages.json`` (the stage names and folders, in order) and one
+ordinary run folder per stage, ``RUN/stage1-pretrain/``, ``RUN/stage2-finetune/``, ..., all created
+(with their resolved config.yaml) before anything trains, after every stage's task was built, so a
+missing dataset of a later stage is reported at once. Stage ``k + 1`` starts from stage ``k``'s final
+networks (``init_from``), and only once stage ``k`` has finished. The stages run in turn; ``--steps N``
+runs N more steps of the current stage and stops there, as for a single run.
+
+``coteach launch --resume RUN`` continues: finished stages are skipped, a started stage resumes from its
+last checkpoint, and the remaining stages start as planned.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from coteach.config import load_config, load_stages
+from coteach.data.base import DatasetError
+from coteach.runtime.checkpoint import CheckpointError, atomic_write, read_latest
+from coteach.runtime.config import ConfigError
+from coteach.runtime.run_dir import RunDirError, create_run_dir, default_run_dir, open_run_dir
+from launcher.launch import command_line_overrides, train_run
+
+STAGES_FILE = "stages.json"
+
+
+def _steps_done(stage_dir: Path) -> int:
+    try:
+        return read_latest(stage_dir).step
+    except (CheckpointError, FileNotFoundError):
+        return 0
+
+
+def _plan(args: argparse.Namespace) -> tuple[Path, list[tuple[str, Path]]]:
+    """The recipe's run folder and its (stage name, stage folder) list; creates them on a fresh launch."""
+    overrides = command_line_overrides(args)
+    if args.resume:
+        top = Path(args.resume)
+        try:
+            raw = json.loads((top / STAGES_FILE).read_text(encoding="utf-8"))
+            stages = [(str(s["name"]), top / str(s["folder"])) for s in raw["stages"]]
+        except (OSError, ValueError, KeyError, TypeError):
+            raise RunDirError(f"{top / STAGES_FILE}: malformed (expected the stage list coteach wrote)") from None
+        if [o for o in overrides if not o.startswith("runtime.")]:
+            raise ConfigError("--resume of a staged run: only runtime placement (--set runtime.*, --runtime) "
+                              "may change")
+        return top, stages
+    top = Path(args.run_dir) if args.run_dir else default_run_dir(args.config)
+    if (top / STAGES_FILE).exists() or (top / "run.json").exists():
+        raise RunDirError(f"{top}: already holds a run; continue it with --resume {top} or pick another --run-dir")
+    planned = load_stages(args.config, overrides, run_dir=str(top))
+    for stage in planned:  # every dataset opens (or fails with its message) before any folder exists
+        try:
+            stage.config.entry.build(stage.config.task_config, stage.config.run)
+        except DatasetError as exc:
+            raise DatasetError(f"stage {stage.name!r}: {exc}") from None
+    top.mkdir(parents=True, exist_ok=True)
+    for stage in planned:
+        create_run_dir(top / stage.folder, stage.config.yaml_text(), stage.config.task, stage.config.config_hash())
+    listing = {"config": str(args.config), "stages": [{"name": s.name, "folder": s.folder} for s in planned]}
+    atomic_write(top / STAGES_FILE, (json.dumps(listing, indent=2) + "\n").encode())
+    return top, [(s.name, top / s.folder) for s in planned]
+
+
+def launch_stages(args: argparse.Namespace) -> int:
+    top, stages = _plan(args)
+    resume_cmd = f"coteach launch --resume {top}"
+    runtime_overrides = [o for o in command_line_overrides(args) if o.startswith("runtime.")] if args.resume else []
+    print(f"coteach: staged run {top}: " + " -> ".join(name for name, _ in stages), flush=True)
+    for index, (name, stage_dir) in enumerate(stages):
+        info, cfg_path = open_run_dir(stage_dir)
+        cfg = load_config(str(cfg_path), runtime_overrides)
+        total = cfg.run.schedule.total_steps
+        done = _steps_done(stage_dir)
+        if done >= total:
+            print(f"coteach: stage {index + 1}/{len(stages)} {name}: done ({done} steps), skipped", flush=True)
+            continue
+        print(f"coteach: stage {index + 1}/{len(stages)} {name}: "
+              + (f"resuming at step {done}" if done else "starting")
+              + (f", from the networks of {cfg.run.init_from}" if cfg.run.init_from and not done else ""), flush=True)
+        task = cfg.entry.build(cfg.task_config, cfg.run)
+        telemetry = None
+        if cfg.run.runtime.telemetry_bind:
+            from launcher.telemetry import TelemetryPublisher
+
+            telemetry = TelemetryPublisher(cfg.run.runtime.telemetry_bind)
+        status = train_run(args, cfg, task, stage_dir, info, done > 0, telemetry, resume_cmd)
+        if status != 0:
+            return status
+        done = _steps_done(stage_dir)
+        if done < total:
+            print(f"coteach: stage {name} stopped at step {done} of {total}; continue with: {resume_cmd}",
+                  flush=True)
+            return 0
+    print(f"coteach: all {len(stages)} stages done; the final networks: {stages[-1][1]}", flush=True)
+    return 0
