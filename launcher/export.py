@@ -14,8 +14,9 @@ from launcher.errors import UsageError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", required=True, metavar="CKPT",
-                   help="a run folder (its latest checkpoint), a manifest.json, or a peer .pt file next to one")
+    p.add_argument("--checkpoint", metavar="CKPT",
+                   help="a run folder (its latest checkpoint), a manifest.json, or a peer .pt file next to one "
+                        "(default: the default weights shipped with coteach)")
     p.add_argument("--format", required=True, choices=["torchscript", "onnx"], help="what to write")
     p.add_argument("--out", required=True, metavar="FILE", help="the file to write (e.g. flow.pt, flow.onnx)")
     p.add_argument("--peer", type=int, help="which network of the checkpoint (default 0, or the .pt file's)")
@@ -55,7 +56,7 @@ def export(args: argparse.Namespace) -> int:
     h, w = _size(args.size, trained.data_size, trained.model_cfg.multiple)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"run_dir": str(trained.run_dir), "run_id": trained.manifest.run_id, "step": trained.step,
+    meta = {"run_dir": str(trained.run_dir), "run_id": trained.run_id, "step": trained.step,
             "peer": trained.peer}
     if args.format == "torchscript":
         export_torchscript(trained.model, out, args.batch, h, w, meta)

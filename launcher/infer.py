@@ -28,8 +28,9 @@ VIDEO_FPS_DEFAULT = 10.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", required=True, metavar="CKPT",
-                   help="a run folder (its latest checkpoint), a manifest.json, or a peer .pt file next to one")
+    p.add_argument("--checkpoint", metavar="CKPT",
+                   help="a run folder (its latest checkpoint), a manifest.json, or a peer .pt file next to one "
+                        "(default: the default weights shipped with coteach)")
     p.add_argument("inputs", nargs="+", metavar="INPUT",
                    help="two (or more) images, a folder of frames, or a video file")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")

@@ -1,6 +1,8 @@
-"""A trained AMFlow from a checkpoint, for ``coteach infer`` and ``coteach export``.
+"""A trained AMFlow from a checkpoint, for ``coteach infer``, ``coteach eval`` and ``coteach export``.
 
 ``ckpt`` may be
+
+- ``None`` or ``"default"``: the default weights shipped in the package (coteach/flow/default_model.py);
 
 - a run folder (``RUN/``): its latest committed checkpoint (``RUN/checkpoints/latest.json``);
 - a manifest (``RUN/checkpoints/step_N/manifest.json`` or ``RUN/checkpoints/latest.json``);
@@ -28,17 +30,15 @@ from coteach.runtime.config import ConfigError
 class TrainedFlow:
     model: AMFlow
     model_cfg: ModelConfig
-    run_dir: Path
-    manifest: Manifest
+    run_dir: Path               # the folder whose config.yaml the model was rebuilt from
+    run_id: str
+    step: int
     peer: int
     data_size: tuple[int, int]  # (H, W) the run trained on
-
-    @property
-    def step(self) -> int:
-        return self.manifest.step
+    label: str = ""             # how to name it to a user (default: run folder, step and peer)
 
     def describe(self) -> str:
-        return f"{self.run_dir} step {self.step} peer {self.peer}"
+        return self.label or f"{self.run_dir} step {self.step} peer {self.peer}"
 
 
 def _read_manifest(path: Path) -> Manifest:
@@ -105,30 +105,48 @@ def resolve_checkpoint(ckpt: str | os.PathLike, peer: int | None = None) -> tupl
     return run_dir, manifest, rank
 
 
-def load_trained(ckpt: str | os.PathLike, peer: int | None = None, device: str = "cpu") -> TrainedFlow:
-    """Rebuild and load the AMFlow of ``ckpt`` (eval mode, on ``device``)."""
+def run_config(run_dir: Path):
+    """The resolved config of a flow run folder (``run_dir/config.yaml``), as a CheckpointError if unusable."""
     from coteach.config import load_config  # late: coteach.config imports the task registry
 
-    run_dir, manifest, rank = resolve_checkpoint(ckpt, peer)
-    if manifest.task != "flow":
-        raise CheckpointError(f"{ckpt}: a {manifest.task!r} checkpoint; infer and export need a flow run")
     try:
         cfg = load_config(str(run_dir / "config.yaml"))
     except ConfigError as exc:
         raise CheckpointError(f"{run_dir / 'config.yaml'}: cannot rebuild the model ({exc})") from None
     if cfg.task != "flow":
-        raise CheckpointError(f"{run_dir}: a {cfg.task!r} run; infer and export need a flow run")
-    state = manifest.load_peer(run_dir, rank)
+        raise CheckpointError(f"{run_dir}: a {cfg.task!r} run; infer, eval and export need a flow run")
+    return cfg
+
+
+def build_model(model_cfg: ModelConfig, state: object, where: Path, config_path: Path) -> AMFlow:
+    """An AMFlow of ``model_cfg`` holding ``state["model"]`` (CheckpointError naming ``where`` if it does not fit)."""
     weights = state.get("model") if isinstance(state, dict) else None
     if not isinstance(weights, dict):
-        raise CheckpointError(f"{manifest.peer_path(run_dir, rank)}: no model weights in it (not a flow peer state)")
-    model = AMFlow(cfg.task_config.model)
+        raise CheckpointError(f"{where}: no model weights in it (not a flow peer state)")
+    model = AMFlow(model_cfg)
     try:
-        model.load_state_dict(weights)
-    except RuntimeError as exc:
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in weights.items()})
+    except (RuntimeError, AttributeError) as exc:
         first = str(exc).strip().splitlines()
         detail = first[1].strip() if len(first) > 1 else first[0] if first else ""
-        raise CheckpointError(f"{manifest.peer_path(run_dir, rank)}: does not fit the model of "
-                              f"{run_dir / 'config.yaml'} ({detail[:200]})") from None
-    model.eval().to(torch.device(device))
-    return TrainedFlow(model, cfg.task_config.model, run_dir, manifest, rank, tuple(cfg.task_config.data.size))
+        raise CheckpointError(f"{where}: does not fit the model of {config_path} ({detail[:200]})") from None
+    return model.eval()
+
+
+def load_trained(ckpt: str | os.PathLike | None, peer: int | None = None, device: str = "cpu") -> TrainedFlow:
+    """Rebuild and load the AMFlow of ``ckpt`` (eval mode, on ``device``); None / "default": the shipped one."""
+    if ckpt is None or str(ckpt) == "default":
+        from coteach.flow.default_model import load_default
+
+        if peer is not None:
+            raise CheckpointError("--peer: the default weights hold a single network; give --checkpoint RUN too")
+        return load_default(device)
+    run_dir, manifest, rank = resolve_checkpoint(ckpt, peer)
+    if manifest.task != "flow":
+        raise CheckpointError(f"{ckpt}: a {manifest.task!r} checkpoint; infer and export need a flow run")
+    cfg = run_config(run_dir)
+    state = manifest.load_peer(run_dir, rank)
+    model = build_model(cfg.task_config.model, state, manifest.peer_path(run_dir, rank), run_dir / "config.yaml")
+    model.to(torch.device(device))
+    return TrainedFlow(model, cfg.task_config.model, run_dir, manifest.run_id, manifest.step, rank,
+                       tuple(cfg.task_config.data.size))
