@@ -34,6 +34,26 @@ class OptimConfig:
     beta2: float = field_with(0.999, bounds=(0.0, 1.0))
     weight_decay: float = field_with(0.0, bounds=(0.0, None))
     grad_clip: float = field_with(0.0, bounds=(0.0, None), help="max grad norm; 0 = off")
+    modulation_lr_scale: float = field_with(
+        0.1, bounds=(0.0, None),
+        help="learning-rate factor of the FMM and CMM parameters (DCN's lr_mult 0.1 for offset branches)")
+
+
+def parameter_groups(model: AMFlow, modulation_lr_scale: float) -> list[dict[str, Any]]:
+    """Adam groups: the FMM/CMM parameters at ``modulation_lr_scale`` x the schedule's lr, the rest at 1x.
+
+    Their offset and mask heads start at zero with a fan-in of hundreds of cost channels; at the full
+    rate Adam moves every one of those weights by ~lr per step, so the predicted offsets jump by pixels
+    within a few steps and scramble the cost volume before the flow has been learnt (measured: a 2-level
+    AMFlow stayed on the zero-flow plateau for 250 steps with FMM and CMM at 1x, see docs/decisions.md).
+    """
+    modulation = [p for name, p in model.named_parameters() if name.startswith(("fmm.", "cmm."))]
+    ids = {id(p) for p in modulation}
+    rest = [p for p in model.parameters() if id(p) not in ids]
+    groups = [{"params": rest, "lr_scale": 1.0}]
+    if modulation:
+        groups.append({"params": modulation, "lr_scale": modulation_lr_scale})
+    return groups
 
 
 def images_to_tensor(batch: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -86,7 +106,7 @@ class FlowPeer:
         self.loss_cfg = loss_cfg
         self.aug_cfg = aug_cfg
         self.optim_cfg = optim_cfg
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=1e-4,
+        self.optimizer = torch.optim.Adam(parameter_groups(self.model, optim_cfg.modulation_lr_scale), lr=1e-4,
                                           betas=(optim_cfg.beta1, optim_cfg.beta2),
                                           weight_decay=optim_cfg.weight_decay)
         self._pending: dict[str, Any] | None = None
@@ -146,7 +166,7 @@ class FlowPeer:
             loss_ss = losses.self_supervision_loss(p["student_flow"], p["ss_target"], ss_mask * p["ss_valid"])
             loss = loss + plan.lambda2 * loss_ss
         for group in self.optimizer.param_groups:
-            group["lr"] = plan.lr
+            group["lr"] = plan.lr * group["lr_scale"]
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.optim_cfg.grad_clip > 0:

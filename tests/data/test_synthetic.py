@@ -1,4 +1,6 @@
 """The synthetic layered dataset: determinism, ground-truth consistency, plausible occlusion."""
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -65,3 +67,28 @@ def test_config_is_validated():
         from_mapping(SyntheticConfig, {"scale_range": [1.2, 0.8]})
     with pytest.raises(ConfigError, match="height"):
         from_mapping(SyntheticConfig, {"height": 2})
+
+
+def test_textures_from_a_folder_of_images(tmp_path):
+    from coteach.data.base import DatasetError
+    from coteach.data.formats import write_image
+
+    colours = np.array([[200, 60, 40], [40, 180, 90]], np.float64)   # two solid-colour "photos"
+    for i, c in enumerate(colours):
+        write_image(tmp_path / f"photo{i}.png", np.full((60, 80, 3), c, np.uint8))
+    cfg = SyntheticConfig(height=32, width=48, layers=2, texture="images", texture_root=str(tmp_path))
+    a, b = make_sample(cfg, 3), make_sample(cfg, 3)
+    assert np.array_equal(a.img1, b.img1) and np.array_equal(a.flow, b.flow)       # deterministic
+    noise = make_sample(SyntheticConfig(height=32, width=48, layers=2), 3)
+    assert np.array_equal(a.flow, noise.flow)                    # same motions, other textures
+    # every layer is a crop of one photo times a colour gain in [0.8, 1.2] per channel
+    for index in range(4):
+        img = make_sample(dataclasses.replace(cfg, layers=0), index).img1.reshape(-1, 3).astype(np.float64)
+        assert (img == img[0]).all()                               # one solid layer
+        ratio = img[0] / colours
+        assert ((ratio > 0.79) & (ratio < 1.21)).all(axis=1).any(), img[0]
+    with pytest.raises(ConfigError, match="texture_root"):
+        from_mapping(SyntheticConfig, {"texture": "images"})
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match="no images for texture_root"):
+        make_sample(SyntheticConfig(texture="images", texture_root=str(tmp_path / "empty")), 0)

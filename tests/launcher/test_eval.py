@@ -83,3 +83,41 @@ def test_eval_errors_are_one_line(args, message):
 def test_eval_help():
     p = coteach("eval", "--help", timeout=60)
     assert p.returncode == 0 and "--dataset" in p.stdout
+
+
+def test_eval_recipe_scores_every_method_on_every_dataset(tmp_path):
+    run = tmp_path / "run"
+    p = coteach("launch", "--runtime", "local", "--config", "configs/demo.yaml", "--steps", "1",
+                "--run-dir", str(run), "--no-live", *SMALL)
+    assert p.returncode == 0, p.stderr
+    recipe = tmp_path / "eval.yaml"
+    out = tmp_path / "out.json"
+    recipe.write_text(f"datasets: [synthetic]\nmethods: [zero, farneback]\nsamples: 2\njson: {out}\n")
+    p = coteach("eval", "--config", str(recipe), "--checkpoint", str(run))
+    assert p.returncode == 0, p.stderr
+    results = json.loads(out.read_text())["results"]
+    assert [r["method"].split()[0] for r in results] == ["checkpoint", "zero", "farneback"]
+    assert all(r["dataset"] == "synthetic" and len(r["samples"]) == 2 for r in results)
+    # the zero-flow row is the mean GT flow magnitude of the run's own held-out pairs
+    zero = results[1]
+    assert zero["aepe"] == pytest.approx(np.mean([s["aepe"] for s in zero["samples"]]), rel=1e-9)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("datasets: [imagenet]\n", "datasets: expected KIND"),
+    ("datasets: [middlebury]\nmethods: [raft]\n", "methods: unknown ['raft']"),
+    ("datasets: [middlebury]\nsample: 3\n", "sample"),
+])
+def test_eval_recipe_errors(tmp_path, text, message):
+    recipe = tmp_path / "eval.yaml"
+    recipe.write_text(text)
+    p = coteach("eval", "--config", str(recipe), "--checkpoint", "none")
+    assert p.returncode == 2 and message in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+def test_middlebury_eval_config_is_a_valid_recipe():
+    from coteach.runtime.config import from_mapping, read_yaml
+    from launcher.evaluate import EvalConfig
+
+    cfg = from_mapping(EvalConfig, read_yaml(str(ROOT / "configs" / "middlebury_eval.yaml")))
+    assert "middlebury" in cfg.datasets and set(cfg.methods) == {"farneback", "dis-fast", "dis"}

@@ -1,0 +1,32 @@
+"""FlowPeer's optimiser: the FMM/CMM parameters train at optim.modulation_lr_scale x the schedule's rate."""
+from __future__ import annotations
+
+import pytest
+
+from coteach.runtime.sampler import StepSource
+from coteach.runtime.schedule import plan_step
+from tests.flow.flow_helpers import tiny_flow_config
+
+
+@pytest.mark.parametrize("scale", [0.1, 1.0])
+def test_modulation_parameters_get_their_own_learning_rate(scale):
+    cfg = tiny_flow_config(optim__modulation_lr_scale=scale)
+    task = cfg.entry.build(cfg.task_config, cfg.run)
+    peer = task.make_peer(0, 5)
+    groups = peer.optimizer.param_groups
+    modulation = {id(p) for name, p in peer.model.named_parameters() if name.startswith(("fmm.", "cmm."))}
+    assert modulation and {id(p) for p in groups[1]["params"]} == modulation
+    assert len(groups[0]["params"]) + len(groups[1]["params"]) == len(list(peer.model.parameters()))
+    src = StepSource(task, cfg.run.seed, cfg.run.batch_size, cfg.run.schedule.epoch_size)
+    inputs = src.inputs(0)
+    plan = plan_step(cfg.run.schedule, 0)
+    maps = peer.teach(inputs.batch, inputs.theta, plan)
+    peer.learn(maps, plan)
+    assert groups[0]["lr"] == pytest.approx(plan.lr)
+    assert groups[1]["lr"] == pytest.approx(plan.lr * scale)
+
+
+def test_without_fmm_and_cmm_there_is_one_group():
+    cfg = tiny_flow_config(model__fmm=False, model__cmm=False)
+    peer = cfg.entry.build(cfg.task_config, cfg.run).make_peer(0, 5)
+    assert len(peer.optimizer.param_groups) == 1
