@@ -83,3 +83,13 @@ def test_tensorboard_logging(tmp_path):
     tags = acc.Tags()["scalars"]
     assert {"peer0/loss", "peer1/loss_ph", "schedule/R"} <= set(tags)
     assert [e.step for e in acc.Scalars("peer0/loss")] == [1, 2]
+
+
+def test_a_missing_dataset_fails_before_the_run_folder_exists(tmp_path):
+    run = tmp_path / "run"
+    p = coteach("launch", "--config", "configs/video.yaml", "--set", f"data.root={tmp_path / 'no_frames'}",
+                "--run-dir", str(run), "--no-live")
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no_frames" in lines[0] and "frame folder" in lines[0], p.stderr
+    assert not run.exists()

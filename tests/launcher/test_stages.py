@@ -114,3 +114,19 @@ def test_a_missing_dataset_of_a_later_stage_fails_before_any_folder_exists(tmp_p
     line = p.stderr.strip().splitlines()
     assert len(line) == 1 and "stage 'finetune'" in line[0] and "no_such_frames" in line[0], p.stderr
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("name, kinds, size", [
+    ("kitti", ("kitti-raw", "kitti2015-mv"), (256, 832)),
+    ("sintel", ("sintel-raw", "sintel"), (384, 832)),
+])
+def test_the_paper_recipes_resolve_to_two_chained_stages(name, kinds, size):
+    from tests.launcher.test_cli import ROOT
+
+    stages = load_stages(str(ROOT / "configs" / f"{name}.yaml"), run_dir="RUN")
+    assert [s.name for s in stages] == ["pretrain", "finetune"]
+    assert tuple(s.config.task_config.data.kind for s in stages) == kinds
+    assert all(s.config.task_config.data.size == size for s in stages)
+    assert stages[1].config.run.init_from == "RUN/stage1-pretrain"
+    assert stages[1].config.run.schedule.lr < stages[0].config.run.schedule.lr
+    assert all(s.config.task_config.model.fmm and s.config.task_config.model.cmm for s in stages)
