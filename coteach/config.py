@@ -108,7 +108,8 @@ def load_config(path: str | None, overrides: Sequence[str] = ()) -> Config:
     if STAGES_KEY in data:
         names = ", ".join(str(st.get("name")) for st in data[STAGES_KEY] if isinstance(st, dict))
         raise ConfigError(f"{path}: a recipe of stages ({names}); `coteach launch --config {path}` runs "
-                          f"them in turn (load them with coteach.config.load_stages)")
+                          f"them in turn; elsewhere give one stage as a plain config (init_from set to the "
+                          f"previous stage's run folder)")
     apply_overrides(data, overrides)
     return config_from_mapping(data)
 

@@ -54,6 +54,8 @@ class SyntheticConfig:
                                           help="background displacement, about this many px at most")
     texture: Literal["noise", "images"] = "noise"
     texture_root: Optional[str] = field_with(None, help="texture: images - a folder of images to crop from")
+    grey_fraction: float = field_with(0.0, bounds=(0.0, 1.0),
+                                      help="share of pairs rendered in grey (like Middlebury's, KITTI 2012's)")
     seed: int = 0
 
     def validate(self) -> None:
@@ -295,6 +297,10 @@ def make_sample(cfg: SyntheticConfig, index: int) -> SyntheticSample:
         occ |= (top1 < j) & layer.inside(ix, iy)
         occ_b |= (top2 < j) & layer.inside(px, py)
 
+    if cfg.grey_fraction > 0 and rng.random() < cfg.grey_fraction:   # drawn last: nothing else changes
+        weights = np.array([0.299, 0.587, 0.114], np.float32)
+        img1 = np.repeat((img1 @ weights)[..., None], 3, axis=-1)
+        img2 = np.repeat((img2 @ weights)[..., None], 3, axis=-1)
     return SyntheticSample(
         img1=_to_uint8(img1), img2=_to_uint8(img2),
         flow=np.stack([qx - gx, qy - gy], axis=-1).astype(np.float32), occlusion=occ,

@@ -130,3 +130,12 @@ def test_the_paper_recipes_resolve_to_two_chained_stages(name, kinds, size):
     assert stages[1].config.run.init_from == "RUN/stage1-pretrain"
     assert stages[1].config.run.schedule.lr < stages[0].config.run.schedule.lr
     assert all(s.config.task_config.model.fmm and s.config.task_config.model.cmm for s in stages)
+
+
+def test_a_staged_recipe_given_to_the_coordinator_is_one_clear_error(tmp_path):
+    p = coteach("coordinator", "--config", "configs/kitti.yaml", "--bind", "tcp://127.0.0.1:0",
+                "--run-dir", str(tmp_path / "r"))
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    line = p.stderr.strip().splitlines()
+    assert len(line) == 1 and "a recipe of stages (pretrain, finetune)" in line[0] and "init_from" in line[0]
+    assert not (tmp_path / "r").exists()
