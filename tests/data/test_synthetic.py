@@ -92,3 +92,17 @@ def test_textures_from_a_folder_of_images(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(DatasetError, match="no images for texture_root"):
         make_sample(SyntheticConfig(texture="images", texture_root=str(tmp_path / "empty")), 0)
+
+
+def test_grey_fraction_renders_that_share_of_pairs_in_grey_and_changes_nothing_else():
+    colour = SyntheticConfig(height=24, width=32, layers=2)
+    grey = dataclasses.replace(colour, grey_fraction=0.5)
+    flags = []
+    for i in range(40):
+        a, b = make_sample(colour, i), make_sample(grey, i)
+        assert np.array_equal(a.flow, b.flow) and np.array_equal(a.occlusion, b.occlusion)
+        is_grey = bool((b.img1 == b.img1[..., :1]).all() and (b.img2 == b.img2[..., :1]).all())
+        if not is_grey:
+            assert np.array_equal(a.img1, b.img1)
+        flags.append(is_grey)
+    assert 10 <= sum(flags) <= 30
