@@ -17,6 +17,8 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(BIN)/coteach launch --config configs/demo.yaml
+	# then the default weights shipped with coteach on a real pair (synthetic if ../shared/data is absent)
+	$(BIN)/coteach infer --example --out runs/demo-flow
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests

@@ -11,7 +11,9 @@ frames (natural order, consecutive pairs; nested folders are sequences, see
 - with ``--video``, per input, ``SOURCE_flow.mp4``: first frame and coloured flow side by side.
 
 CPU by default (``--device cuda`` for a GPU). The model and its weights come from the checkpoint's run
-folder (coteach/flow/trained.py).
+folder, or without ``--checkpoint`` from the default weights shipped in the package (coteach/flow/trained.py).
+``--example`` runs on a sample pair and, as ``--preview`` does, draws the first frame and its coloured flow
+in the terminal (what ``make demo`` ends with).
 """
 from __future__ import annotations
 
@@ -31,8 +33,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", metavar="CKPT",
                    help="a run folder (its latest checkpoint), a manifest.json, or a peer .pt file next to one "
                         "(default: the default weights shipped with coteach)")
-    p.add_argument("inputs", nargs="+", metavar="INPUT",
+    p.add_argument("inputs", nargs="*", metavar="INPUT",
                    help="two (or more) images, a folder of frames, or a video file")
+    p.add_argument("--example", action="store_true",
+                   help="instead of INPUT: a sample pair (Middlebury RubberWhale from $COTEACH_DATA or "
+                        "../shared/data when present, else a synthetic pair); implies --preview")
+    p.add_argument("--preview", action="store_true", help="also draw the first pair and its flow in the terminal")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
     p.add_argument("--peer", type=int, help="which network of the checkpoint (default 0, or the .pt file's)")
     p.add_argument("--kitti-png", action="store_true", help="write KITTI 16-bit flow PNGs instead of .flo")
@@ -120,6 +126,45 @@ class _VideoOut:
             self.writer.release()
 
 
+def example_inputs(out: Path) -> tuple[list[str], str]:
+    """A sample pair: Middlebury RubberWhale when the data folder has it, else a synthetic pair written to ``out``."""
+    from coteach.data.paths import data_root
+
+    folder = data_root() / "middlebury" / "other-data" / "RubberWhale"
+    pair = [folder / "frame10.png", folder / "frame11.png"]
+    if all(p.is_file() for p in pair):
+        return [str(p) for p in pair], f"Middlebury RubberWhale ({folder})"
+    from coteach.data.formats import write_image
+    from coteach.data.synthetic import SyntheticConfig, make_sample
+
+    sample = make_sample(SyntheticConfig(height=192, width=256, layers=2), 0)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / "example_frame1.png", out / "example_frame2.png"]
+    write_image(paths[0], sample.img1)
+    write_image(paths[1], sample.img2)
+    return [str(p) for p in paths], f"a synthetic pair ({data_root()} has no Middlebury RubberWhale)"
+
+
+def terminal_preview(images: list[np.ndarray], columns: int = 40):
+    """Images side by side as rich text: two pixel rows per character (upper half block), ``columns`` wide each."""
+    import cv2
+    from rich.text import Text
+
+    h, w = images[0].shape[:2]
+    rows = max(2, round(columns * h / w / 2) * 2)
+    small = [cv2.resize(img, (columns, rows), interpolation=cv2.INTER_AREA) for img in images]
+    text = Text()
+    for y in range(0, rows, 2):
+        for k, img in enumerate(small):
+            if k:
+                text.append("  ")
+            for x in range(columns):
+                top, bottom = img[y, x], img[y + 1, x]
+                text.append("\u2580", style=f"rgb({top[0]},{top[1]},{top[2]}) on rgb({bottom[0]},{bottom[1]},{bottom[2]})")
+        text.append("\n")
+    return text
+
+
 def infer(args: argparse.Namespace) -> int:
     import torch
     from rich.console import Console
@@ -137,6 +182,14 @@ def infer(args: argparse.Namespace) -> int:
         raise UsageError("--device cuda: no CUDA device is available to this torch build; use --device cpu")
     if args.max_flow is not None and args.max_flow <= 0:
         raise UsageError(f"--max-flow {args.max_flow}: must be > 0 pixels")
+    if args.example:
+        if args.inputs:
+            raise UsageError("--example runs on a sample pair: drop the INPUT arguments")
+        args.inputs, about = example_inputs(Path(args.out))
+        args.preview = True
+        print(f"coteach: example pair: {about}", flush=True)
+    elif not args.inputs:
+        raise UsageError("give INPUT (two images, a folder of frames or a video file), or --example")
     sources = collect_sources(args.inputs)           # input errors before the model is loaded
     trained = load_trained(args.checkpoint, args.peer, args.device)
     device = torch.device(args.device)
@@ -147,6 +200,7 @@ def infer(args: argparse.Namespace) -> int:
     stderr = Console(stderr=True)
     videos: list[Path] = []
     written = 0
+    first: list[np.ndarray] = []
     columns = (TextColumn("[bold]infer"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                TextColumn("ETA"), TimeRemainingColumn(), TextColumn("{task.description}"))
     with Progress(*columns, console=stderr, disable=not stderr.is_terminal) as progress:
@@ -173,6 +227,9 @@ def infer(args: argparse.Namespace) -> int:
                     write_image(base.with_name(base.name + "_color.png"), color)
                     if video is not None:
                         video.write(sample.img1, color)
+                    if not first:
+                        first = [sample.img1, color]
+                        first_name = base.with_name(base.name + "_color.png")
                     written += 1
                     progress.advance(task)
             finally:
@@ -184,4 +241,13 @@ def infer(args: argparse.Namespace) -> int:
     print(f"coteach: {written} flows ({kind} + _color.png) in {out} from {trained.describe()}", flush=True)
     for v in videos:
         print(f"  video: {v}", flush=True)
+    if args.preview and first:
+        console = Console()
+        if console.is_terminal:
+            console.print(terminal_preview(first))
+            print(f"  left: the first frame; right: its flow ({first_name}; colour = direction, "
+                  f"saturation = speed)", flush=True)
+        else:
+            print(f"  the flow of the first pair: {first_name} (colour = direction, saturation = speed; "
+                  f"drawn here when run in a terminal)", flush=True)
     return 0

@@ -1,0 +1,359 @@
+"""Does co-teaching help? Co-teaching vs a single network and the FMM/CMM ablations, against OpenCV.
+
+    .venv/bin/python benchmarks/accuracy.py [--steps 400] [--out runs/accuracy] [--markdown BENCHMARKS.md]
+
+Every variant trains from ``configs/accuracy.yaml`` (the recipe: a 3-level AMFlow on 96x96 synthetic
+pairs, batch 4) for the same number of steps through the real command line, one run folder each::
+
+    coteach launch --config configs/accuracy.yaml --run-dir OUT/VARIANT --no-live
+                   --set schedule.epochs=E --set schedule.epoch_size=STEPS/E [variant's --set ...]
+
+then every network (peer) of every variant is scored on the fixed held-out synthetic validation set
+(the recipe's data config, indices from VALIDATION_OFFSET on, never trained on) and on every sample
+with ground truth in ../shared/data (``$COTEACH_DATA``): Middlebury (grey), Sintel alley_1 clean and
+final, KITTI 2012 (flow_occ) and FlyingChairs. OpenCV's zero flow, Farneback, DIS fast and DIS medium
+are computed on the same pairs in the same run. A variant's figure is the mean AEPE of its networks
+(KITTI: also Fl-all); the per-network figures are in the JSON.
+
+Variants (the ``self`` baseline runs the same code with each network using its own maps, ARFlow's
+strategy, so that "equal compute" holds: 2 networks, the same steps, batches and augmentations):
+
+==============  =====================================================================
+pair            co-teaching, 2 networks swap occlusion maps (the paper)
+self            single-network training, 2 independent networks (the baseline)
+pair-no-fmm     co-teaching without the flow modulation module
+pair-no-cmm     co-teaching without the cost-volume modulation module
+pair-neither    co-teaching without FMM and CMM (PWC-Lite)
+ring3           3 networks, i taught by i+1
+mean3           3 networks, each taught by the mean of the others' maps
+==============  =====================================================================
+
+A variant whose run folder already holds a checkpoint at the full budget is not retrained (delete the
+folder to retrain), so an interrupted study can be rerun to finish. ``--ship DIR`` copies the network
+of the ``pair`` variant with the lowest *synthetic validation* AEPE (never chosen on the real
+benchmarks) into DIR as default weights (coteach/flow/default_model.py). The default weights shipped in
+the package (see configs/default_model.yaml for how they were made) are scored on the same pairs as a
+row of their own; ``--from-json FILE`` keeps an earlier run's variants and baselines and only re-scores
+that row and rewrites the report.
+
+Writes ``OUT/accuracy.json`` (or ``--json``) and, with ``--markdown``, the Markdown report.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from coteach.config import load_config  # noqa: E402
+from coteach.data.base import DatasetError  # noqa: E402
+from coteach.eval.baselines import baseline  # noqa: E402
+from coteach.eval.metrics import evaluate as run_metrics  # noqa: E402
+from coteach.runtime.checkpoint import CheckpointError, read_latest  # noqa: E402
+from launcher.evaluate import model_predictor, open_samples  # noqa: E402
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    what: str
+    overrides: tuple[str, ...]
+
+    @property
+    def peers(self) -> int:
+        for o in self.overrides:
+            if o.startswith("runtime.peers="):
+                return int(o.split("=", 1)[1])
+        return 2
+
+
+VARIANTS = (
+    Variant("pair", "co-teaching, 2 networks", ("runtime.topology=pair", "runtime.peers=2")),
+    Variant("self", "single network (own maps), 2 independent networks", ("runtime.topology=self", "runtime.peers=2")),
+    Variant("pair-no-fmm", "co-teaching without FMM", ("runtime.topology=pair", "runtime.peers=2", "model.fmm=false")),
+    Variant("pair-no-cmm", "co-teaching without CMM", ("runtime.topology=pair", "runtime.peers=2", "model.cmm=false")),
+    Variant("pair-neither", "co-teaching without FMM and CMM",
+            ("runtime.topology=pair", "runtime.peers=2", "model.fmm=false", "model.cmm=false")),
+    Variant("ring3", "co-teaching, 3 networks in a ring", ("runtime.topology=ring", "runtime.peers=3")),
+    Variant("mean3", "co-teaching, 3 networks, mean of the others", ("runtime.topology=mean", "runtime.peers=3")),
+)
+BASELINES = (("zero", "zero flow"), ("farneback", "OpenCV Farneback"), ("dis_fast", "OpenCV DIS fast"),
+             ("dis_medium", "OpenCV DIS medium"))
+DATASETS = ("synthetic", "middlebury", "sintel-clean", "sintel-final", "kitti2012", "chairs")
+DATASET_TITLES = {"synthetic": "synthetic val", "middlebury": "Middlebury", "sintel-clean": "Sintel clean",
+                  "sintel-final": "Sintel final", "kitti2012": "KITTI 2012", "chairs": "Chairs"}
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--config", default="configs/accuracy.yaml")
+    p.add_argument("--steps", type=int, default=400, help="training steps per variant (the budget)")
+    p.add_argument("--epochs", type=int, help="schedule.epochs (default: the config's)")
+    p.add_argument("--out", default="runs/accuracy", help="folder for the run folders and the JSON")
+    p.add_argument("--variants", default=",".join(v.name for v in VARIANTS), help="comma-separated subset")
+    p.add_argument("--datasets", default=",".join(DATASETS), help="comma-separated subset of " + ",".join(DATASETS))
+    p.add_argument("--val-samples", type=int, default=32, help="held-out synthetic pairs")
+    p.add_argument("--runtime", choices=["distributed", "local"], default="distributed")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="an extra override for every variant (repeatable)")
+    p.add_argument("--threads", type=int, default=2, help="torch threads for the evaluation")
+    p.add_argument("--json", help="results JSON (default OUT/accuracy.json)")
+    p.add_argument("--markdown", help="also write the Markdown report here (e.g. BENCHMARKS.md)")
+    p.add_argument("--ship", metavar="DIR", help="write the best pair network here as the default weights")
+    p.add_argument("--from-json", metavar="FILE", help="reuse the variants and baselines of an earlier run's "
+                   "JSON; only re-score the shipped default weights and rewrite the report")
+    args = p.parse_args(argv)
+    known = {v.name for v in VARIANTS}
+    args.variant_list = [v for v in VARIANTS if v.name in args.variants.split(",")]
+    unknown = set(args.variants.split(",")) - known
+    bad_ds = set(args.datasets.split(",")) - set(DATASETS)
+    if unknown or bad_ds:
+        p.error(f"unknown variant(s) {sorted(unknown)} or dataset(s) {sorted(bad_ds)}")
+    args.dataset_list = [d for d in DATASETS if d in args.datasets.split(",")]
+    return args
+
+
+def schedule_overrides(args: argparse.Namespace) -> list[str]:
+    epochs = args.epochs or load_config(args.config).run.schedule.epochs
+    if args.steps % epochs:
+        raise SystemExit(f"--steps {args.steps} must be a multiple of the epochs ({epochs}); pass --epochs")
+    return [f"schedule.epochs={epochs}", f"schedule.epoch_size={args.steps // epochs}"]
+
+
+def launch_command(args: argparse.Namespace, variant: Variant, run_dir: Path) -> list[str]:
+    sets = schedule_overrides(args) + list(variant.overrides) + list(args.overrides)
+    cmd = ["coteach", "launch", "--config", args.config, "--runtime", args.runtime,
+           "--run-dir", str(run_dir), "--no-live"]
+    for s in sets:
+        cmd += ["--set", s]
+    return cmd
+
+
+def trained_steps(run_dir: Path) -> int:
+    try:
+        return read_latest(run_dir).step
+    except (CheckpointError, OSError, FileNotFoundError):
+        return -1
+
+
+def train(args: argparse.Namespace, variant: Variant, run_dir: Path) -> dict:
+    cmd = launch_command(args, variant, run_dir)
+    wall_file = run_dir.parent / f"{variant.name}.wall_s"
+    if trained_steps(run_dir) >= args.steps:
+        print(f"[{variant.name}] already trained: {run_dir}", flush=True)
+        wall = float(wall_file.read_text()) if wall_file.is_file() else None
+        return {"command": shlex.join(cmd), "wall_s": wall, "reused": True}
+    if run_dir.exists():
+        raise SystemExit(f"{run_dir} exists but holds no checkpoint at step {args.steps}: delete it to retrain")
+    print(f"[{variant.name}] {shlex.join(cmd)}", flush=True)
+    t0 = time.perf_counter()
+    log = run_dir.parent / f"{variant.name}.log"
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    exe = [sys.executable, "-m", "launcher.cli"] + cmd[1:]
+    with open(log, "w", encoding="utf-8") as out:
+        rc = subprocess.run(exe, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT).returncode
+    if rc != 0:
+        raise SystemExit(f"[{variant.name}] training failed (exit {rc}); see {log}")
+    wall = time.perf_counter() - t0
+    wall_file.write_text(f"{wall:.1f}\n")
+    print(f"[{variant.name}] trained in {wall:.0f} s", flush=True)
+    return {"command": shlex.join(cmd), "wall_s": round(wall, 1), "reused": False}
+
+
+def load_datasets(args: argparse.Namespace) -> tuple[dict[str, list], dict[str, str]]:
+    data_cfg = load_config(args.config, args.overrides).task_config.data
+    found, skipped = {}, {}
+    for name in args.dataset_list:
+        try:
+            _, samples = open_samples(name, data_cfg, args.val_samples)
+        except DatasetError as exc:
+            skipped[name] = str(exc).splitlines()[0]
+            print(f"skipping {name}: {skipped[name]}", flush=True)
+            continue
+        found[name] = [s for s in samples if s.flow is not None]
+    return found, skipped
+
+
+def score(predict, datasets: dict[str, list]) -> dict[str, dict]:
+    out = {}
+    for name, samples in datasets.items():
+        t0 = time.perf_counter()
+        summary, _ = run_metrics(samples, predict)
+        out[name] = {"aepe": float(summary["all/epe"]), "fl_all": float(summary.get("all/fl", float("nan"))),
+                     "seconds_per_pair": (time.perf_counter() - t0) / len(samples)}
+    return out
+
+
+def mean_over(networks: list[dict], dataset: str, key: str) -> float:
+    return float(np.mean([n[dataset][key] for n in networks]))
+
+
+def run(args: argparse.Namespace) -> dict:
+    import torch
+
+    out = Path(args.out)
+    datasets, skipped = load_datasets(args)
+    results: dict = {"config": args.config, "steps": args.steps, "overrides": args.overrides,
+                     "runtime": args.runtime, "machine": f"{platform.processor() or platform.machine()}, "
+                     f"{os.cpu_count()} cores", "datasets": {k: len(v) for k, v in datasets.items()},
+                     "skipped_datasets": skipped, "variants": {}, "baselines": {}}
+    for variant in args.variant_list:
+        run_dir = out / variant.name
+        info = train(args, variant, run_dir)
+        torch.set_num_threads(args.threads)
+        networks = []
+        for peer in range(variant.peers):
+            predict, _ = model_predictor(str(run_dir), peer)
+            networks.append(score(predict, datasets))
+        results["variants"][variant.name] = {
+            "what": variant.what, **info, "run_dir": str(run_dir), "networks": networks,
+            "mean": {d: {"aepe": mean_over(networks, d, "aepe"), "fl_all": mean_over(networks, d, "fl_all")}
+                     for d in datasets}}
+        print(f"[{variant.name}] " + "  ".join(f"{DATASET_TITLES[d]} {results['variants'][variant.name]['mean'][d]['aepe']:.3f}"
+                                                for d in datasets), flush=True)
+    for key, what in BASELINES:
+        scores = score(baseline(key, threads=args.threads), datasets)
+        results["baselines"][key] = {"what": what, "mean": scores}
+        print(f"[{key}] " + "  ".join(f"{DATASET_TITLES[d]} {scores[d]['aepe']:.3f}" for d in datasets), flush=True)
+    results["comparisons"] = comparisons(results)
+    return results
+
+
+def score_default(results: dict, datasets: dict[str, list]) -> None:
+    """Add the row of the default weights shipped in the package (if any), scored on the same pairs."""
+    import torch
+
+    from coteach.flow.default_model import DEFAULT_DIR, read_recipe
+    from coteach.runtime.checkpoint import CheckpointError
+
+    try:
+        recipe = read_recipe()
+    except CheckpointError as exc:
+        print(f"no default weights row: {exc}", flush=True)
+        return
+    torch.set_num_threads(2)
+    predict, _ = model_predictor(None, None)
+    results["default_weights"] = {"what": f"default weights ({DEFAULT_DIR.relative_to(ROOT)})",
+                                  "recipe": recipe, "mean": score(predict, datasets)}
+
+
+def _ratio(results: dict, a: str, b: str, dataset: str) -> float | None:
+    v = results["variants"]
+    if a in v and b in v and dataset in v[a]["mean"]:
+        return v[a]["mean"][dataset]["aepe"] / v[b]["mean"][dataset]["aepe"]
+    return None
+
+
+def comparisons(results: dict) -> dict:
+    """Ratios of mean AEPE (< 1: the first is better) on every dataset."""
+    pairs = {"pair/self": ("pair", "self"), "pair/pair-neither": ("pair", "pair-neither"),
+             "pair/pair-no-fmm": ("pair", "pair-no-fmm"), "pair/pair-no-cmm": ("pair", "pair-no-cmm"),
+             "ring3/self": ("ring3", "self"), "mean3/self": ("mean3", "self")}
+    out = {}
+    for label, (a, b) in pairs.items():
+        ratios = {d: _ratio(results, a, b, d) for d in results["datasets"]}
+        if any(r is not None for r in ratios.values()):
+            out[label] = ratios
+    return out
+
+
+def markdown(results: dict) -> str:
+    ds = list(results["datasets"])
+    intro = [
+        "# Accuracy study: co-teaching vs a single network, FMM/CMM ablations, OpenCV baselines", "",
+        f"Written by `{results['command']}` (benchmarks/accuracy.py) on {results['machine']}, "
+        f"{time.strftime('%Y-%m-%d', time.gmtime())}. Budget: {results['steps']} training steps per variant "
+        f"from `{results['config']}`" + (f" with `--set {' '.join(results['overrides'])}`" if results["overrides"] else "")
+        + f", {results['runtime']} runtime; evaluation pairs: "
+        + ", ".join(f"{DATASET_TITLES[d]} {n}" for d, n in results["datasets"].items()) + ".",
+        "A variant's figure is the mean AEPE over its networks (per-network figures in the JSON); "
+        "lower is better.", ""]
+    head = ["row"] + [f"{DATASET_TITLES[d]} AEPE" for d in ds]
+    if "kitti2012" in ds:
+        head.append("KITTI 2012 Fl-all")
+    head.append("train wall s")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+
+    def cells(mean: dict) -> list[str]:
+        c = [f"{mean[d]['aepe']:.3f}" for d in ds]
+        if "kitti2012" in ds:
+            c.append(f"{100 * mean['kitti2012']['fl_all']:.1f} %")
+        return c
+
+    for name, v in results["variants"].items():
+        wall = "-" if v["wall_s"] is None else f"{v['wall_s']:.0f}"
+        lines.append("| " + " | ".join([f"{name} ({len(v['networks'])} nets)"] + cells(v["mean"]) + [wall]) + " |")
+    if results.get("default_weights"):
+        d = results["default_weights"]
+        lines.append("| " + " | ".join([f"**{d['what']}**"] + cells(d["mean"]) + ["-"]) + " |")
+    for name, b in results["baselines"].items():
+        lines.append("| " + " | ".join([b["what"]] + cells(b["mean"]) + ["-"]) + " |")
+    lines += ["", "Ratios of mean AEPE (below 1: the first row is better):", "",
+              "| ratio | " + " | ".join(DATASET_TITLES[d] for d in ds) + " |", "|" + "---|" * (len(ds) + 1)]
+    for label, ratios in results["comparisons"].items():
+        lines.append(f"| {label} | " + " | ".join("-" if ratios[d] is None else f"{ratios[d]:.3f}" for d in ds) + " |")
+    lines += ["", "Commands (each row's training; evaluation by this script):", ""]
+    for name, v in results["variants"].items():
+        lines.append(f"- `{name}`: `{v['command']}`")
+    if results["skipped_datasets"]:
+        lines += ["", "Skipped datasets: " + "; ".join(f"{k}: {v}" for k, v in results["skipped_datasets"].items())]
+    if results.get("default_weights"):
+        r = results["default_weights"]["recipe"]
+        lines += ["", f"The default weights: network {r.get('peer')} of run {r.get('run_id')} at step {r.get('step')}, "
+                  f"{r.get('selected_by')}; trained by `{r.get('command')}`"
+                  + (f", starting from `{r['init_from']}`" if r.get("init_from") else "") + "."]
+    return "\n".join(intro + lines) + "\n"
+
+
+def ship(results: dict, target: Path) -> dict:
+    """Copy the pair network with the lowest synthetic-validation AEPE to ``target`` (default weights)."""
+    from coteach.flow.default_model import save_default
+
+    v = results["variants"]["pair"]
+    best = int(np.argmin([n["synthetic"]["aepe"] for n in v["networks"]]))
+    recipe = {"command": v["command"], "peer": best, "steps": results["steps"],
+              "selected_by": "lowest synthetic validation AEPE among the pair variant's networks",
+              "scores": v["networks"][best]}
+    save_default(v["run_dir"], best, target, recipe)
+    return recipe
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    json_path = Path(args.json or Path(args.out) / "accuracy.json")
+    if args.from_json:
+        results = json.loads(Path(args.from_json).read_text(encoding="utf-8"))
+        datasets, _ = load_datasets(args)
+        score_default(results, {d: datasets[d] for d in results["datasets"] if d in datasets})
+    else:
+        t0 = time.perf_counter()
+        results = run(args)
+        results["total_wall_s"] = round(time.perf_counter() - t0, 1)
+        results["command"] = shlex.join(["python", "benchmarks/accuracy.py", *(sys.argv[1:] if argv is None else argv)])
+        if args.ship:
+            results["shipped"] = ship(results, Path(args.ship))
+        datasets, _ = load_datasets(args)
+        score_default(results, datasets)
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(results, indent=2), encoding="utf-8")
+    table = markdown(results)
+    print(table)
+    if args.markdown:
+        Path(args.markdown).write_text(table, encoding="utf-8")
+    print(f"results: {json_path}" + (f", {args.markdown}" if args.markdown else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

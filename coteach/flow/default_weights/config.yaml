@@ -1,0 +1,132 @@
+task: flow
+seed: 1
+batch_size: 4
+schedule:
+  epochs: 10
+  epoch_size: 200
+  tau: 0.8
+  tk_fraction: 0.1
+  lambda2_max: 0.15
+  lambda2_start: 0.4
+  lambda2_ramp: 0.2
+  lr: 0.001
+  lr_decay: 0.85
+runtime:
+  kind: distributed
+  peers: 2
+  topology: pair
+  threads: 1
+  device: cpu
+  pin_cores: true
+  checkpoint_every: 400
+  max_restarts: 0
+  transport: ipc
+  bind: null
+  telemetry_bind: null
+  heartbeat_ivl_s: 1.0
+  heartbeat_timeout_s: 5.0
+  step_deadline_factor: 10.0
+  step_deadline_floor_s: 30.0
+  join_timeout_s: 120.0
+  max_bad_messages: 100
+  curve: false
+  keys_dir: null
+  faults: []
+init_from: runs/accuracy/pair
+model:
+  fmm: true
+  cmm: true
+  channels:
+  - 16
+  - 32
+  corr_radius: 4
+  self_corr_radius: 3
+  decoder_channels:
+  - 32
+  - 32
+  - 24
+  - 16
+  - 8
+  context: false
+  normalize_features: true
+  output_level: 1
+loss:
+  photometric: census
+  scale: 0.5
+  level_weights:
+  - 1.0
+  - 1.0
+  - 1.0
+  - 1.0
+  - 0.0
+  smooth_weight: 2.0
+  edge_alpha: 50.0
+  occlusion: range
+  ss_mask: ddflow
+data:
+  kind: synthetic
+  samples: 20000
+  synthetic:
+    height: 96
+    width: 96
+    layers: 3
+    max_translation: 8.0
+    max_rotation_deg: 10.0
+    scale_range:
+    - 0.9
+    - 1.1
+    background_motion: 20.0
+    texture: images
+    texture_root: ../shared/data/frames
+    grey_fraction: 0.33
+    seed: 2
+  root: null
+  resize: null
+  crop: null
+  sintel_pass: clean
+  split: training
+  skip_bad: false
+augment:
+  enabled: true
+  flip: true
+  vflip: false
+  zoom_range:
+  - 1.0
+  - 1.5
+  squeeze_range:
+  - 0.86
+  - 1.16
+  max_rotation_deg: 17.0
+  translation: 0.2
+  keep_inside: true
+  rel_zoom_range:
+  - 0.9
+  - 1.1
+  rel_rotation_deg: 3.0
+  rel_translation: 0.015
+  brightness_range:
+  - 0.8
+  - 1.2
+  contrast_range:
+  - 0.8
+  - 1.2
+  saturation_range:
+  - 0.8
+  - 1.2
+  gamma_range:
+  - 0.8
+  - 1.25
+  blur_prob: 0.2
+  blur_sigma_max: 1.0
+  noise_prob: 0.5
+  noise_std_max: 0.03
+  patch_count_max: 3
+  patch_size_range:
+  - 0.05
+  - 0.2
+optim:
+  beta1: 0.9
+  beta2: 0.999
+  weight_decay: 0.0
+  grad_clip: 0.0
+  modulation_lr_scale: 0.1

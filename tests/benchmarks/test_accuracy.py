@@ -1,0 +1,71 @@
+"""A miniature of benchmarks/accuracy.py end to end: every variant trains (2 steps), every network and
+every OpenCV baseline is scored, and the report has a row for each; --ship writes loadable weights."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import accuracy  # noqa: E402
+
+TINY = ["data.synthetic.height=32", "data.synthetic.width=32", "model.channels=[8,16]",
+        "model.decoder_channels=[16,16,8,8,8]", "batch_size=1"]
+
+
+def test_miniature_accuracy_study_produces_every_row(tmp_path):
+    sets = [a for s in TINY for a in ("--set", s)]
+    out = tmp_path / "acc"
+    p = subprocess.run([sys.executable, "benchmarks/accuracy.py", "--steps", "2", "--epochs", "1",
+                        "--runtime", "local", "--val-samples", "2", "--datasets", "synthetic",
+                        "--out", str(out), "--markdown", str(tmp_path / "B.md"), "--ship", str(tmp_path / "w"),
+                        *sets], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    results = json.loads((out / "accuracy.json").read_text())
+    assert list(results["variants"]) == [v.name for v in accuracy.VARIANTS]
+    for name, v in results["variants"].items():
+        assert len(v["networks"]) == (3 if name.endswith("3") else 2)
+        assert np.isfinite(v["mean"]["synthetic"]["aepe"])
+        assert "coteach launch --config configs/accuracy.yaml" in v["command"]
+    assert list(results["baselines"]) == [k for k, _ in accuracy.BASELINES]
+    table = (tmp_path / "B.md").read_text()
+    for v in accuracy.VARIANTS:
+        assert f"| {v.name} (" in table
+    for _, what in accuracy.BASELINES:
+        assert f"| {what} |" in table
+    assert "pair/self" in table
+
+    # a rerun reuses what is trained (an interrupted study finishes where it stopped) with equal figures
+    again = subprocess.run([sys.executable, "benchmarks/accuracy.py", "--steps", "2", "--epochs", "1",
+                            "--runtime", "local", "--val-samples", "2", "--datasets", "synthetic",
+                            "--variants", "pair", "--out", str(out), "--json", str(tmp_path / "again.json"),
+                            *sets], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and "[pair] already trained" in again.stdout, again.stdout + again.stderr
+    rerun = json.loads((tmp_path / "again.json").read_text())["variants"]["pair"]
+    assert rerun["mean"] == results["variants"]["pair"]["mean"] and rerun["reused"]
+    assert rerun["wall_s"] == results["variants"]["pair"]["wall_s"]
+
+    # the shipped network loads through the default-weights loader and gives finite flow
+    from coteach.flow.default_model import load_default
+    from coteach.flow.inference import predict_flow
+    import torch
+
+    trained = load_default(folder=tmp_path / "w")
+    recipe = json.loads((tmp_path / "w" / "recipe.json").read_text())
+    assert recipe["peer"] in (0, 1) and recipe["step"] == 2
+    flow = predict_flow(trained.model, torch.rand(1, 3, 40, 56), torch.rand(1, 3, 40, 56))
+    assert flow.shape == (1, 2, 40, 56) and torch.isfinite(flow).all()
+
+    # benchmarks/ship_default.py picks a run's network on its synthetic validation set
+    import ship_default
+
+    assert ship_default.main([str(out / "ring3"), "--out", str(tmp_path / "w3"), "--val-samples", "2"]) == 0
+    shipped = json.loads((tmp_path / "w3" / "recipe.json").read_text())
+    scores = shipped["validation_aepe"]
+    assert len(scores) == 3 and shipped["peer"] == int(np.argmin(scores))
+    assert load_default(folder=tmp_path / "w3").step == 2

@@ -1,0 +1,88 @@
+"""The default weights shipped in the package: they load offline, are checked, and give finite flow."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from coteach.data.formats import read_image
+from coteach.flow.default_model import DEFAULT_DIR, load_default
+from coteach.flow.inference import predict_flow
+from coteach.flow.peer import images_to_tensor
+from coteach.flow.trained import load_trained
+from coteach.runtime.checkpoint import CheckpointError
+
+ROOT = Path(__file__).resolve().parents[2]
+DATA = Path(os.environ.get("COTEACH_DATA", ROOT.parent / "shared" / "data"))
+PAIR = DATA / "middlebury" / "other-data" / "RubberWhale"
+
+
+def test_the_package_ships_small_default_weights_with_their_recipe():
+    files = {p.name: p.stat().st_size for p in DEFAULT_DIR.iterdir()}
+    assert {"weights.pt", "config.yaml", "recipe.json"} <= set(files)
+    assert sum(files.values()) < 15 * 2**20
+    recipe = json.loads((DEFAULT_DIR / "recipe.json").read_text())
+    assert recipe["command"].startswith("coteach launch") and "synthetic validation" in recipe["selected_by"]
+
+
+def test_default_weights_give_finite_flow_of_the_right_shape_on_a_real_pair():
+    if not PAIR.is_dir():
+        pytest.skip(f"real Middlebury pair not found at {PAIR} (set COTEACH_DATA)")
+    img1, img2 = read_image(PAIR / "frame10.png"), read_image(PAIR / "frame11.png")
+    trained = load_trained(None)                       # no --checkpoint: the default weights
+    with torch.no_grad():
+        flow = predict_flow(trained.model, images_to_tensor(img1[None], "cpu"), images_to_tensor(img2[None], "cpu"))
+    assert flow.shape == (1, 2, *img1.shape[:2]) and torch.isfinite(flow).all()
+    assert float(flow.abs().mean()) > 0.05              # it moves: not the zero-flow plateau
+
+
+def test_default_weights_on_an_odd_sized_synthetic_pair():
+    trained = load_default()
+    a, b = torch.rand(1, 3, 37, 53), torch.rand(1, 3, 37, 53)
+    with torch.no_grad():
+        flow = predict_flow(trained.model, a, b)
+    assert flow.shape == (1, 2, 37, 53) and torch.isfinite(flow).all()
+
+
+def test_the_terminal_preview_draws_both_images_in_colour():
+    from rich.console import Console
+
+    from launcher.infer import terminal_preview
+
+    red = np.zeros((20, 40, 3), np.uint8)
+    red[..., 0] = 255
+    console = Console(record=True, width=200, color_system="truecolor", force_terminal=True)
+    console.print(terminal_preview([red, red[:, :, ::-1].copy()], columns=10))
+    out = console.export_text(styles=True)
+    assert out.count("\u2580") == 2 * 10 * 2                  # 2 images x 10 columns x 2 rows of blocks
+    assert "255;0;0" in out and "0;0;255" in out
+
+
+def test_altered_default_weights_are_refused(tmp_path):
+    folder = tmp_path / "weights"
+    shutil.copytree(DEFAULT_DIR, folder)
+    data = bytearray((folder / "weights.pt").read_bytes())
+    data[-100] ^= 0xFF
+    (folder / "weights.pt").write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="sha256"):
+        load_default(folder=folder)
+    with pytest.raises(CheckpointError, match="no default weights in this install"):
+        load_default(folder=tmp_path / "none")
+
+
+def test_infer_example_shows_the_default_model_s_flow(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "launcher.cli", "infer", "--example", "--out", str(tmp_path)],
+                       capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert "example pair:" in p.stdout and "the default weights" in p.stdout
+    assert "the flow of the first pair:" in p.stdout      # not a terminal here: the path, no blocks
+    colour = list(tmp_path.glob("*_color.png"))
+    assert len(colour) == 1 and read_image(colour[0]).shape[2] == 3
+    assert np.isfinite(np.fromfile(next(tmp_path.glob("*.flo")), np.float32)[3:]).all()
