@@ -299,10 +299,13 @@ def markdown(results: dict) -> str:
         lines.append("| " + " | ".join([f"**{d['what']}**"] + cells(d["mean"]) + ["-"]) + " |")
     for name, b in results["baselines"].items():
         lines.append("| " + " | ".join([b["what"]] + cells(b["mean"]) + ["-"]) + " |")
+    if results.get("json"):
+        lines += ["", f"Every figure, per network too: `{results['json']}`."]
     lines += ["", "Ratios of mean AEPE (below 1: the first row is better):", "",
               "| ratio | " + " | ".join(DATASET_TITLES[d] for d in ds) + " |", "|" + "---|" * (len(ds) + 1)]
     for label, ratios in results["comparisons"].items():
         lines.append(f"| {label} | " + " | ".join("-" if ratios[d] is None else f"{ratios[d]:.3f}" for d in ds) + " |")
+    lines += ["", "Targets (issue 6), checked from the figures above:", ""] + targets(results)
     lines += ["", "Commands (each row's training; evaluation by this script):", ""]
     for name, v in results["variants"].items():
         lines.append(f"- `{name}`: `{v['command']}`")
@@ -314,6 +317,31 @@ def markdown(results: dict) -> str:
                   f"{r.get('selected_by')}; trained by `{r.get('command')}`"
                   + (f", starting from `{r['init_from']}`" if r.get("init_from") else "") + "."]
     return "\n".join(intro + lines) + "\n"
+
+
+def targets(results: dict) -> list[str]:
+    """The study's targets as Markdown bullets, each marked met or missed from the measured figures."""
+    v, b, out = results["variants"], results["baselines"], []
+    mark = lambda ok: "**met**" if ok else "**missed**"  # noqa: E731
+    if "pair" in v and "self" in v and "synthetic" in results["datasets"]:
+        r = v["pair"]["mean"]["synthetic"]["aepe"] / v["self"]["mean"]["synthetic"]["aepe"]
+        spread = max(max(n["synthetic"]["aepe"] for n in x["networks"]) - min(n["synthetic"]["aepe"] for n in x["networks"])
+                     for x in (v["pair"], v["self"]))
+        gap = v["self"]["mean"]["synthetic"]["aepe"] - v["pair"]["mean"]["synthetic"]["aepe"]
+        out.append(f"- co-teaching beats the single network by >= 5 % on the synthetic validation set: pair/self = "
+                   f"{r:.3f} ({100 * (1 - r):.1f} % better): {mark(r <= 0.95)}; one seed, and the networks of one "
+                   f"variant differ by up to {spread:.3f} AEPE, so the margin of {gap:.3f} is "
+                   + ("within" if gap < spread else "beyond") + " that spread")
+    if "pair" in v and "pair-neither" in v and "synthetic" in results["datasets"]:
+        r = v["pair"]["mean"]["synthetic"]["aepe"] / v["pair-neither"]["mean"]["synthetic"]["aepe"]
+        out.append(f"- FMM + CMM beat neither on the synthetic validation set: pair/pair-neither = {r:.3f}: {mark(r < 1)}")
+    d = results.get("default_weights")
+    if d and "middlebury" in d["mean"] and "farneback" in b:
+        ours, fb = d["mean"]["middlebury"]["aepe"], b["farneback"]["mean"]["middlebury"]["aepe"]
+        dis = b.get("dis_fast", {}).get("mean", {}).get("middlebury", {}).get("aepe")
+        out.append(f"- the default weights beat Farneback on Middlebury: {ours:.3f} vs {fb:.3f}: {mark(ours < fb)}"
+                   + (f" (DIS fast {dis:.3f})" if dis is not None else ""))
+    return out
 
 
 def ship(results: dict, target: Path) -> dict:
@@ -345,6 +373,7 @@ def main(argv=None) -> int:
             results["shipped"] = ship(results, Path(args.ship))
         datasets, _ = load_datasets(args)
         score_default(results, datasets)
+    results["json"] = str(json_path)
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(results, indent=2), encoding="utf-8")
     table = markdown(results)
