@@ -190,7 +190,13 @@ class FlowPeer:
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        try:
+            self.optimizer.load_state_dict(state["optimizer"])
+        except ValueError as exc:  # e.g. a checkpoint from before the FMM/CMM parameter group existed
+            from coteach.runtime.checkpoint import CheckpointError
+
+            raise CheckpointError(f"the optimiser state does not fit this version's parameter groups ({exc}); "
+                                  f"start a new run from these networks with --set init_from=RUN") from None
 
     def load_weights(self, state: Mapping[str, Any]) -> None:
         self.model.load_state_dict(state["model"])

@@ -28,8 +28,8 @@ from coteach.runtime.run_config import RunConfig, peer_seed
 from coteach.runtime.sampler import StepSource
 from coteach.runtime.schedule import StepPlan, plan_step
 from coteach.runtime.task import Task, TaskPeer
-from coteach.runtime.warm_start import warm_start
 from coteach.runtime.topology import route
+from coteach.runtime.warm_start import warm_start
 
 
 @dataclass

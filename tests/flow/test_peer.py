@@ -30,3 +30,15 @@ def test_without_fmm_and_cmm_there_is_one_group():
     cfg = tiny_flow_config(model__fmm=False, model__cmm=False)
     peer = cfg.entry.build(cfg.task_config, cfg.run).make_peer(0, 5)
     assert len(peer.optimizer.param_groups) == 1
+
+
+def test_an_optimiser_state_with_other_groups_is_a_clear_error():
+    import torch
+
+    from coteach.runtime.checkpoint import CheckpointError
+
+    cfg = tiny_flow_config()
+    peer = cfg.entry.build(cfg.task_config, cfg.run).make_peer(0, 5)
+    old = torch.optim.Adam(peer.model.parameters())          # one group, as before modulation_lr_scale
+    with pytest.raises(CheckpointError, match="init_from"):
+        peer.load_state_dict({"model": peer.model.state_dict(), "optimizer": old.state_dict()})
