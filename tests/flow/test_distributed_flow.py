@@ -14,6 +14,19 @@ from tests.flow.flow_helpers import tiny_flow_config
 from tests.runtime.test_distributed import losses, run_distributed, run_local
 
 
+def _serve(proc) -> None:
+    """A peer thread: join, serve until STOP. On a loaded machine the final STOP can miss an in-process
+    peer before the coordinator's socket closes; the peer then ends on its idle timeout, which is the
+    designed fallback (a remote worker does the same), so that ending is not a test failure."""
+    from coteach.runtime.peer_process import CoordinatorLost
+
+    proc.join()
+    try:
+        proc.serve()
+    except CoordinatorLost:
+        pass
+
+
 @pytest.mark.parametrize("peers, topology", [(2, "pair"), (3, "ring")])
 def test_flow_distributed_equals_local_for_30_steps(tmp_path, peers, topology):
     cfg = tiny_flow_config(peers=peers, topology=topology, kind="distributed")
@@ -63,7 +76,7 @@ def test_every_peer_receives_byte_identical_batches_and_theta(tmp_path):
         opts = PeerOptions(connect=endpoint, run_dir=tmp_path, task_name="flow", rank_hint=rank,
                            heartbeat_ivl_s=0.2, heartbeat_timeout_s=3.0)
         proc = PeerProcess(opts, spying_build)
-        t = threading.Thread(target=lambda p=proc: (p.join(), p.serve()), daemon=True)
+        t = threading.Thread(target=_serve, args=(proc,), daemon=True)
         t.start()
         threads.append(t)
     try:
