@@ -29,11 +29,10 @@ mean3           3 networks, each taught by the mean of the others' maps
 ==============  =====================================================================
 
 A variant whose run folder already holds a checkpoint at the full budget is not retrained (delete the
-folder to retrain), so an interrupted study can be rerun to finish. ``--ship DIR`` copies the network
-of the ``pair`` variant with the lowest *synthetic validation* AEPE (never chosen on the real
-benchmarks) into DIR as default weights (coteach/flow/default_model.py). The default weights shipped in
-the package (see configs/default_model.yaml for how they were made) are scored on the same pairs as a
-row of their own; ``--from-json FILE`` keeps an earlier run's variants and baselines and only re-scores
+folder to retrain), so an interrupted study can be rerun to finish. ``benchmarks/ship_default.py RUN``
+makes default weights of a run's best network on its synthetic validation set (never chosen on the
+real benchmarks). The default weights shipped in the package (see configs/default_model.yaml for how
+they were made) are scored on the same pairs as a row of their own; ``--from-json FILE`` keeps an earlier run's variants and baselines and only re-scores
 that row and rewrites the report.
 
 Writes ``OUT/accuracy.json`` (or ``--json``) and, with ``--markdown``, the Markdown report.
@@ -110,7 +109,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=2, help="torch threads for the evaluation")
     p.add_argument("--json", help="results JSON (default OUT/accuracy.json)")
     p.add_argument("--markdown", help="also write the Markdown report here (e.g. BENCHMARKS.md)")
-    p.add_argument("--ship", metavar="DIR", help="write the best pair network here as the default weights")
     p.add_argument("--from-json", metavar="FILE", help="reuse the variants and baselines of an earlier run's "
                    "JSON; only re-score the shipped default weights and rewrite the report")
     args = p.parse_args(argv)
@@ -344,19 +342,6 @@ def targets(results: dict) -> list[str]:
     return out
 
 
-def ship(results: dict, target: Path) -> dict:
-    """Copy the pair network with the lowest synthetic-validation AEPE to ``target`` (default weights)."""
-    from coteach.flow.default_model import save_default
-
-    v = results["variants"]["pair"]
-    best = int(np.argmin([n["synthetic"]["aepe"] for n in v["networks"]]))
-    recipe = {"command": v["command"], "peer": best, "steps": results["steps"],
-              "selected_by": "lowest synthetic validation AEPE among the pair variant's networks",
-              "scores": v["networks"][best]}
-    save_default(v["run_dir"], best, target, recipe)
-    return recipe
-
-
 def main(argv=None) -> int:
     args = parse_args(argv)
     json_path = Path(args.json or Path(args.out) / "accuracy.json")
@@ -369,8 +354,6 @@ def main(argv=None) -> int:
         results = run(args)
         results["total_wall_s"] = round(time.perf_counter() - t0, 1)
         results["command"] = shlex.join(["python", "benchmarks/accuracy.py", *(sys.argv[1:] if argv is None else argv)])
-        if args.ship:
-            results["shipped"] = ship(results, Path(args.ship))
         datasets, _ = load_datasets(args)
         score_default(results, datasets)
     results["json"] = str(json_path)

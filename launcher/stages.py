@@ -33,8 +33,9 @@ def _steps_done(stage_dir: Path) -> int:
         return 0
 
 
-def _plan(args: argparse.Namespace) -> tuple[Path, list[tuple[str, Path]]]:
-    """The recipe's run folder and its (stage name, stage folder) list; creates them on a fresh launch."""
+def _plan(args: argparse.Namespace) -> tuple[Path, list[tuple[str, Path]], dict[str, object]]:
+    """The recipe's run folder, its (stage name, stage folder) list and, on a fresh launch, each stage's
+    task (built to check its dataset before the folders are created)."""
     overrides = command_line_overrides(args)
     if args.resume:
         top = Path(args.resume)
@@ -46,14 +47,15 @@ def _plan(args: argparse.Namespace) -> tuple[Path, list[tuple[str, Path]]]:
         if [o for o in overrides if not o.startswith("runtime.")]:
             raise ConfigError("--resume of a staged run: only runtime placement (--set runtime.*, --runtime) "
                               "may change")
-        return top, stages
+        return top, stages, {}
     top = Path(args.run_dir) if args.run_dir else default_run_dir(args.config)
     if (top / STAGES_FILE).exists() or (top / "run.json").exists():
         raise RunDirError(f"{top}: already holds a run; continue it with --resume {top} or pick another --run-dir")
     planned = load_stages(args.config, overrides, run_dir=str(top))
+    tasks = {}
     for stage in planned:  # every dataset opens (or fails with its message) before any folder exists
         try:
-            stage.config.entry.build(stage.config.task_config, stage.config.run)
+            tasks[stage.name] = stage.config.entry.build(stage.config.task_config, stage.config.run)
         except DatasetError as exc:
             raise DatasetError(f"stage {stage.name!r}: {exc}") from None
     top.mkdir(parents=True, exist_ok=True)
@@ -61,11 +63,11 @@ def _plan(args: argparse.Namespace) -> tuple[Path, list[tuple[str, Path]]]:
         create_run_dir(top / stage.folder, stage.config.yaml_text(), stage.config.task, stage.config.config_hash())
     listing = {"config": str(args.config), "stages": [{"name": s.name, "folder": s.folder} for s in planned]}
     atomic_write(top / STAGES_FILE, (json.dumps(listing, indent=2) + "\n").encode())
-    return top, [(s.name, top / s.folder) for s in planned]
+    return top, [(s.name, top / s.folder) for s in planned], tasks
 
 
 def launch_stages(args: argparse.Namespace) -> int:
-    top, stages = _plan(args)
+    top, stages, tasks = _plan(args)
     resume_cmd = f"coteach launch --resume {top}"
     runtime_overrides = [o for o in command_line_overrides(args) if o.startswith("runtime.")] if args.resume else []
     print(f"coteach: staged run {top}: " + " -> ".join(name for name, _ in stages), flush=True)
@@ -80,7 +82,7 @@ def launch_stages(args: argparse.Namespace) -> int:
         print(f"coteach: stage {index + 1}/{len(stages)} {name}: "
               + (f"resuming at step {done}" if done else "starting")
               + (f", from the networks of {cfg.run.init_from}" if cfg.run.init_from and not done else ""), flush=True)
-        task = cfg.entry.build(cfg.task_config, cfg.run)
+        task = tasks[name] if name in tasks else cfg.entry.build(cfg.task_config, cfg.run)
         telemetry = None
         if cfg.run.runtime.telemetry_bind:
             from launcher.telemetry import TelemetryPublisher

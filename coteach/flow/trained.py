@@ -125,8 +125,8 @@ def build_model(model_cfg: ModelConfig, state: object, where: Path, config_path:
         raise CheckpointError(f"{where}: no model weights in it (not a flow peer state)")
     model = AMFlow(model_cfg)
     try:
-        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in weights.items()})
-    except (RuntimeError, AttributeError) as exc:
+        model.load_state_dict(weights)
+    except RuntimeError as exc:
         first = str(exc).strip().splitlines()
         detail = first[1].strip() if len(first) > 1 else first[0] if first else ""
         raise CheckpointError(f"{where}: does not fit the model of {config_path} ({detail[:200]})") from None

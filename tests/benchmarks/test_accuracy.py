@@ -1,5 +1,5 @@
 """A miniature of benchmarks/accuracy.py end to end: every variant trains (2 steps), every network and
-every OpenCV baseline is scored, and the report has a row for each; --ship writes loadable weights."""
+every OpenCV baseline is scored, and the report has a row for each; ship_default.py ships a network of it."""
 from __future__ import annotations
 
 import json
@@ -23,7 +23,7 @@ def test_miniature_accuracy_study_produces_every_row(tmp_path):
     out = tmp_path / "acc"
     p = subprocess.run([sys.executable, "benchmarks/accuracy.py", "--steps", "2", "--epochs", "1",
                         "--runtime", "local", "--val-samples", "2", "--datasets", "synthetic",
-                        "--out", str(out), "--markdown", str(tmp_path / "B.md"), "--ship", str(tmp_path / "w"),
+                        "--out", str(out), "--markdown", str(tmp_path / "B.md"),
                         *sets], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     results = json.loads((out / "accuracy.json").read_text())
@@ -50,22 +50,20 @@ def test_miniature_accuracy_study_produces_every_row(tmp_path):
     assert rerun["mean"] == results["variants"]["pair"]["mean"] and rerun["reused"]
     assert rerun["wall_s"] == results["variants"]["pair"]["wall_s"]
 
-    # the shipped network loads through the default-weights loader and gives finite flow
-    from coteach.flow.default_model import load_default
-    from coteach.flow.inference import predict_flow
+    # benchmarks/ship_default.py picks a run's network on its synthetic validation set; the shipped
+    # network loads through the default-weights loader and gives finite flow
     import torch
 
-    trained = load_default(folder=tmp_path / "w")
-    recipe = json.loads((tmp_path / "w" / "recipe.json").read_text())
-    assert recipe["peer"] in (0, 1) and recipe["step"] == 2
-    flow = predict_flow(trained.model, torch.rand(1, 3, 40, 56), torch.rand(1, 3, 40, 56))
-    assert flow.shape == (1, 2, 40, 56) and torch.isfinite(flow).all()
-
-    # benchmarks/ship_default.py picks a run's network on its synthetic validation set
     import ship_default
+    from coteach.flow.default_model import load_default
+    from coteach.flow.inference import predict_flow
 
-    assert ship_default.main([str(out / "ring3"), "--out", str(tmp_path / "w3"), "--val-samples", "2"]) == 0
-    shipped = json.loads((tmp_path / "w3" / "recipe.json").read_text())
-    scores = shipped["validation_aepe"]
-    assert len(scores) == 3 and shipped["peer"] == int(np.argmin(scores))
-    assert load_default(folder=tmp_path / "w3").step == 2
+    for variant, count in (("pair", 2), ("ring3", 3)):
+        folder = tmp_path / f"w_{variant}"
+        assert ship_default.main([str(out / variant), "--out", str(folder), "--val-samples", "2"]) == 0
+        shipped = json.loads((folder / "recipe.json").read_text())
+        scores = shipped["validation_aepe"]
+        assert len(scores) == count and shipped["peer"] == int(np.argmin(scores)) and shipped["step"] == 2
+        trained = load_default(folder=folder)
+        flow = predict_flow(trained.model, torch.rand(1, 3, 40, 56), torch.rand(1, 3, 40, 56))
+        assert flow.shape == (1, 2, 40, 56) and torch.isfinite(flow).all()
