@@ -113,7 +113,7 @@ def launch_distributed(cfg: Config, task: Task, run_dir: Path, info: RunInfo, *,
             coordinator = Coordinator(task, cfg.run, run_dir, run_id=info.run_id, config_text=cfg.yaml_text(),
                                       bind=bind, observer=observer,
                                       telemetry_bind=None if telemetry is not None else rt.telemetry_bind,
-                                      curve=curve, key_ranks=key_ranks, ctx=ctx)
+                                      curve=curve, key_ranks=key_ranks, ctx=ctx, config_hash=info.config_hash)
         except zmq.ZMQError as exc:
             raise ConfigError(f"cannot listen at {bind}: {exc.strerror}") from None
         if telemetry is not None:  # same thread as the launcher's own messages: one socket is safe

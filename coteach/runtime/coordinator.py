@@ -31,7 +31,7 @@ import zmq
 
 from coteach.runtime import protocol
 from coteach.runtime.checkpoint import CheckpointError, Manifest, PeerFile, commit_manifest, read_latest
-from coteach.runtime.local import RunObserver, RunResult
+from coteach.runtime.local import RunObserver, RunResult, check_manifest, resume_step
 from coteach.runtime.metrics import MetricsLog, step_record
 from coteach.runtime.run_config import RunConfig
 from coteach.runtime.sampler import StepInputs, StepSource
@@ -85,12 +85,16 @@ class Coordinator:
     def __init__(self, task: Task, run: RunConfig, run_dir: str | Path, *, run_id: str, config_text: str,
                  bind: str, observer: RunObserver | None = None, supervisor: PeerSupervisor | None = None,
                  curve: CurveKeys | None = None, key_ranks: KeyRanks | None = None,
-                 telemetry_bind: str | None = None, ctx: zmq.Context | None = None):
+                 telemetry_bind: str | None = None, ctx: zmq.Context | None = None,
+                 config_hash: str | None = None):
         if curve is not None and key_ranks is None:
             raise ValueError("a CURVE coordinator needs key_ranks (the allow-list): ranks come from keys")
         self.task, self.run, self.run_dir = task, run, Path(run_dir)
         self.run_id, self.config_text = run_id, config_text
         self.wire_hash = protocol.config_hash(config_text)
+        # what the manifests record and a restore checks: the computation's hash (the launcher's run.json
+        # config_hash, which placement changes keep), else the config text's
+        self.config_hash = config_hash or self.wire_hash
         self.observer = observer or RunObserver()
         self.supervisor = supervisor
         self.key_ranks = key_ranks
@@ -122,13 +126,14 @@ class Coordinator:
         self._stop_requested = True
 
     def train(self, steps: int | None = None, resume: bool = False) -> RunResult:
-        start = read_latest(self.run_dir).step if resume else 0
+        start = resume_step(self.run_dir, self.task.name, self._hashes(), self.run.runtime.topology,
+                            self.n) if resume else 0
         total = self.run.schedule.total_steps
         end = total if steps is None else min(total, start + steps)
         log = MetricsLog(self.run_dir, resume_step=start if resume else None)
         result = RunResult(steps_done=start)
         restarts = 0
-        restore_from: int | None = start if resume else None
+        restore_from: int | None = start if resume and start else None
         previous = None
         if threading.current_thread() is threading.main_thread():
             previous = signal.signal(signal.SIGINT, lambda *_: self.request_stop())
@@ -137,7 +142,11 @@ class Coordinator:
         try:
             while True:
                 try:
-                    self._join()
+                    try:
+                        self._join()
+                    except RunFailed:
+                        self._stop_peers("the run failed to start")  # peers that did join exit now
+                        raise
                     if restore_from is not None:
                         self._restore(restore_from)
                     first = result.steps_done
@@ -166,6 +175,7 @@ class Coordinator:
                     self.observer.on_event(
                         f"restart {restarts}/{self.run.runtime.max_restarts}: incarnation {self.incarnation}, "
                         f"continuing at step {resume_at}")
+                    self._stop_peers(f"restart after a fault ({fault})")  # remote ones rejoin when restarted
                     self._forget_peers()
                     self.step_times.clear()
                     if self.supervisor is not None:
@@ -423,13 +433,14 @@ class Coordinator:
             self._send(slot.routing_id, protocol.ckpt(self.incarnation, step, rels[rank]))
         acks = self._collect(protocol.ACK, step, deadline_s=max(60.0, self._deadline_s()))
         files = [PeerFile(r, f"peer{r}.pt", acks[r].fields["sha256"]) for r in range(self.n)]
-        manifest = Manifest(self.run_id, step, self.task.name, self.wire_hash, self.run.runtime.topology, files)
+        manifest = Manifest(self.run_id, step, self.task.name, self.config_hash, self.run.runtime.topology, files)
         path = commit_manifest(self.run_dir, manifest)
         self.observer.on_event(f"checkpoint at step {step}: {path.parent}")
         return path
 
     def _restore(self, step: int) -> None:
         manifest = read_latest(self.run_dir)
+        check_manifest(manifest, self.task.name, self._hashes(), self.run.runtime.topology, self.n, str(self.run_dir))
         if manifest.step != step:
             raise RunFailed(f"latest checkpoint is step {manifest.step}, expected {step}")
         for rank, slot in self.slots.items():
@@ -438,6 +449,10 @@ class Coordinator:
             self._send(slot.routing_id, protocol.restore(self.incarnation, step, rel, entry.sha256))
         self._collect(protocol.ACK, step, deadline_s=max(60.0, self._deadline_s()))
         self.observer.on_event(f"peers restored from step {step}")
+
+    def _hashes(self) -> list[str]:
+        # manifests written before the coordinator recorded the computation's hash hold the text's
+        return [self.config_hash, self.wire_hash]
 
     def _stop_peers(self, reason: str) -> None:
         for slot in list(self.slots.values()):

@@ -22,7 +22,8 @@ from typing import Callable, Sequence
 
 import torch
 
-from coteach.runtime.checkpoint import Manifest, PeerFile, commit_manifest, read_latest, save_state, step_dir
+from coteach.runtime.checkpoint import (CheckpointError, Manifest, PeerFile, commit_manifest, read_latest,
+                                        save_state, step_dir)
 from coteach.runtime.metrics import MetricsLog, step_record
 from coteach.runtime.run_config import RunConfig, peer_seed
 from coteach.runtime.sampler import StepSource
@@ -65,6 +66,28 @@ def write_checkpoint(run_dir: Path, step: int, run_id: str, task: str, config_ha
     return commit_manifest(run_dir, Manifest(run_id, step, task, config_hash, topology, files))
 
 
+def check_manifest(manifest: Manifest, task: str, config_hashes: Sequence[str], topology: str, peers: int,
+                   where: str) -> None:
+    """Refuse a checkpoint of another task, config, topology or number of peers (a CheckpointError)."""
+    theirs = {"task": manifest.task, "config hash": manifest.config_hash, "topology": manifest.topology,
+              "peers": len(manifest.peers)}
+    ours = {"task": task, "config hash": config_hashes[0], "topology": topology, "peers": peers}
+    for key in ours:
+        same = theirs[key] in config_hashes if key == "config hash" else theirs[key] == ours[key]
+        if not same:
+            raise CheckpointError(f"{where}: the checkpoint of step {manifest.step} has {key} {theirs[key]!r}, "
+                                  f"this run {ours[key]!r}: it belongs to another run")
+
+
+def resume_step(run_dir: Path, task: str, config_hashes: Sequence[str], topology: str, peers: int) -> int:
+    """The step a resumed run continues at: its latest checkpoint's (checked), or 0 if it has none yet."""
+    if not (Path(run_dir) / "checkpoints" / "latest.json").exists():
+        return 0  # stopped before its first checkpoint: start over
+    manifest = read_latest(run_dir)
+    check_manifest(manifest, task, config_hashes, topology, peers, str(run_dir))
+    return manifest.step
+
+
 class LocalRuntime:
     """Runs all peers of a co-teaching run inside this process."""
 
@@ -99,6 +122,8 @@ class LocalRuntime:
     def restore(self) -> int:
         """Load the latest committed checkpoint of the run folder; returns the step to continue at."""
         manifest = read_latest(self.run_dir)
+        check_manifest(manifest, self.task.name, [self.config_hash], self.run.runtime.topology, len(self.peers),
+                       str(self.run_dir))
         for rank, peer in enumerate(self.peers):
             peer.load_state_dict(manifest.load_peer(self.run_dir, rank))
         self.observer.on_event(f"resumed from step {manifest.step}")
@@ -107,7 +132,10 @@ class LocalRuntime:
     def train(self, steps: int | None = None, resume: bool = False) -> RunResult:
         """Train until ``steps`` more steps are done (default: to the end of the schedule)."""
         torch.set_num_threads(self.run.runtime.threads)
-        start = self.restore() if resume else 0
+        start = 0
+        if resume and resume_step(self.run_dir, self.task.name, [self.config_hash], self.run.runtime.topology,
+                                  len(self.peers)):
+            start = self.restore()
         total = self.run.schedule.total_steps
         end = total if steps is None else min(total, start + steps)
         log = MetricsLog(self.run_dir, resume_step=start if resume else None)

@@ -3,10 +3,15 @@
 Life of a peer (Paranoid-Pirate style: an explicit loop, explicit timeouts)::
 
     HELLO -> WELCOME (rank, run id, incarnation, config)   or REJECT -> exit 2
+             (a retryable REJECT, e.g. a HELLO while a run is in progress: HELLO again until the
+             join timeout; a restart after a fault readmits the peer)
     loop:  STEP -> teach -> MAPS ; TEACH -> learn -> DONE
            CKPT -> write state (tmp, fsync, rename) -> ACK(sha256)
            RESTORE -> load state (sha256 checked) -> ACK
            STOP -> exit 0
+    exit status: 0 stopped by the coordinator (run over, or a restart), 2 rejected, 3 coordinator
+    unreachable or silent, 4 protocol (max_bad_messages invalid messages, or out of order), 1 an
+    error of the peer's own (reported to the coordinator as ERROR first)
     a heartbeat thread sends PING on its own socket every heartbeat_ivl_s, so a stopped or
     unreachable peer is seen by the coordinator; a coordinator silent for heartbeat_timeout_s
     (while this peer waits) makes the peer exit: nothing is left behind on any host.
@@ -34,6 +39,7 @@ import zmq
 from coteach.runtime import protocol
 from coteach.runtime.checkpoint import CheckpointError, load_state, save_state
 from coteach.runtime.run_config import RunConfig, peer_seed
+from coteach.runtime.schedule import plan_step
 from coteach.runtime.sockets import CurveKeys, peer_socket
 from coteach.runtime.task import ArraySpec, Task, TaskPeer
 from coteach.runtime.warm_start import warm_start
@@ -80,17 +86,21 @@ def _check_arrays(arrays: dict, spec: dict[str, ArraySpec], what: str) -> None:
             raise protocol.ProtocolError(f"{what}: {exc}", "shape") from None
 
 
-def parse_faults(faults: tuple[str, ...]) -> dict[tuple[int, int], str]:
-    """``kind:rank:step`` drills (kill, stop, hang, raise) -> {(rank, step): kind}."""
+def parse_faults(faults: tuple[str, ...]) -> dict[tuple[int, int, str], str]:
+    """``kind:rank:step[@phase]`` drills -> {(rank, step, phase): kind}; phase is ``step`` (on STEP,
+    the default), ``ckpt`` (on the CKPT of that step, before writing) or ``restore`` (on the RESTORE
+    of that step, before loading)."""
     out = {}
     for item in faults:
-        kind, rank, step = item.split(":")
-        out[(int(rank), int(step))] = kind
+        kind, rank, when = item.split(":")
+        step, _, phase = when.partition("@")
+        out[(int(rank), int(step), phase or "step")] = kind
     return out
 
 
 def inject_fault(kind: str) -> None:
-    """Fault drills: the peer dies, freezes, spins or raises on purpose (incarnation 0 only)."""
+    """Fault drills: the peer dies, freezes, spins or raises on purpose (incarnation 0 only; RESTORE
+    drills in incarnation 1, the first restart)."""
     if kind == "kill":
         os.kill(os.getpid(), signal.SIGKILL)
     elif kind == "stop":
@@ -141,7 +151,7 @@ class PeerProcess:
         self.task: Task | None = None
         self.run: RunConfig | None = None
         self.rank = -1
-        self.faults: dict[tuple[int, int], str] = {}
+        self.faults: dict[tuple[int, int, str], str] = {}
 
     # -- receiving ------------------------------------------------------------------------------
     def _recv(self, timeout_s: float) -> protocol.Message:
@@ -178,10 +188,17 @@ class PeerProcess:
                 f"could not connect to the coordinator at {self.opts.connect} within "
                 f"{self.opts.join_timeout_s:.1f} s (not running or unreachable; with CURVE: this "
                 f"worker's key is not allow-listed or coordinator.key is not the coordinator's)")
-        protocol.send(self.sock, protocol.hello(self.opts.task_name, None, pid=os.getpid(),
-                                                host=pysocket.gethostname()[:255], device="cpu",
-                                                rank=self.opts.rank_hint))
-        msg = self._recv(self.opts.join_timeout_s)
+        deadline = time.monotonic() + self.opts.join_timeout_s
+        while True:
+            protocol.send(self.sock, protocol.hello(self.opts.task_name, None, pid=os.getpid(),
+                                                    host=pysocket.gethostname()[:255], device="cpu",
+                                                    rank=self.opts.rank_hint))
+            msg = self._recv(max(0.1, deadline - time.monotonic()))
+            if msg.kind != protocol.REJECT or not msg.fields["retryable"] or time.monotonic() >= deadline:
+                break
+            print(f"coteach peer: not admitted yet ({msg.fields['reason']}); trying again", file=sys.stderr,
+                  flush=True)
+            time.sleep(min(1.0, self.opts.heartbeat_ivl_s))
         if msg.kind == protocol.REJECT:
             raise SystemExit(self._fail(EXIT_REJECTED, f"rejected by the coordinator: {msg.fields['reason']}"))
         if msg.kind != protocol.WELCOME:
@@ -193,6 +210,7 @@ class PeerProcess:
         self.task, self.run = self.build(msg.fields["config"])
         rt = self.run.runtime
         self.faults = parse_faults(rt.faults)
+        self.opts.max_bad_messages = rt.max_bad_messages  # the run's limit, as the coordinator's
         import torch
 
         torch.set_num_threads(rt.threads)
@@ -217,7 +235,7 @@ class PeerProcess:
             msg = self._recv(idle)
             kind, f = msg.kind, msg.fields
             if kind == protocol.STOP:
-                return EXIT_OK
+                return self._stopped(msg)
             self.incarnation = max(self.incarnation, f.get("incarnation", self.incarnation))
             if kind == protocol.STEP:
                 try:
@@ -226,9 +244,11 @@ class PeerProcess:
                     self._drop(exc)
             elif kind == protocol.CKPT:
                 path = self._inside_run_dir(f["path"])
+                self._drill("ckpt", f["step"], 0)
                 sha = save_state(path, self.peer.state_dict())
                 protocol.send(self.sock, protocol.ack(self.incarnation, f["step"], sha, f["path"]))
             elif kind == protocol.RESTORE:
+                self._drill("restore", f["step"], 1)
                 self.peer.load_state_dict(load_state(self._inside_run_dir(f["path"]), f["sha256"]))
                 protocol.send(self.sock, protocol.ack(self.incarnation, f["step"], f["sha256"], f["path"]))
             # TEACH outside a step, WELCOME or REJECT now: ignored as out of order
@@ -246,12 +266,7 @@ class PeerProcess:
         bs = self.run.batch_size
         _check_arrays(batch, self.task.batch_spec(bs), "STEP batch")
         _check_arrays(theta, self.task.theta_spec(bs), "STEP theta")
-        if self.incarnation == 0 and (self.rank, plan.step) in self.faults:
-            kind = self.faults[(self.rank, plan.step)]
-            if kind == "garbage":
-                self._send_garbage(plan)
-            else:
-                inject_fault(kind)
+        self._drill("step", plan.step, 0)
         t0 = time.perf_counter()
         maps = self.peer.teach(batch, theta, plan)
         t1 = time.perf_counter()
@@ -259,7 +274,7 @@ class PeerProcess:
         while True:
             msg = self._recv(max(self.opts.heartbeat_timeout_s, self.run.runtime.step_deadline_floor_s) * 2)
             if msg.kind == protocol.STOP:
-                raise SystemExit(EXIT_OK)
+                raise SystemExit(self._stopped(msg))
             if msg.kind == protocol.TEACH and msg.fields["step"] == plan.step:
                 break
             if msg.kind == protocol.STEP:  # the coordinator restarted the step (a restore follows)
@@ -270,6 +285,24 @@ class PeerProcess:
         t3 = time.perf_counter()
         protocol.send(self.sock, protocol.done(self.incarnation, plan.step, scalars,
                                                {"teach_s": t1 - t0, "wait_s": t2 - t1, "learn_s": t3 - t2}))
+
+    def _stopped(self, msg: protocol.Message) -> int:
+        print(f"coteach peer {self.rank}: stopped by the coordinator ({msg.fields['reason']})", file=sys.stderr,
+              flush=True)
+        return EXIT_OK
+
+    def _drill(self, phase: str, step: int, incarnation: int) -> None:
+        """A fault drill of runtime.faults for this rank, step and phase, if any (see parse_faults)."""
+        kind = self.faults.get((self.rank, step, phase))
+        if kind is None or self.incarnation != incarnation:
+            return
+        print(f"coteach peer {self.rank}: fault drill {kind} at step {step} ({phase}) t={time.time():.6f}",
+              file=sys.stderr, flush=True)
+        if kind == "garbage":
+            assert self.run is not None
+            self._send_garbage(plan_step(self.run.schedule, step))
+        else:
+            inject_fault(kind)
 
     def _send_garbage(self, plan) -> None:
         """Fault drill: invalid and stale messages from a member of the run, before its real MAPS."""
@@ -314,6 +347,13 @@ def run_peer(opts: PeerOptions, build: TaskBuilder) -> int:
         return proc.serve()
     except CoordinatorLost as exc:
         return proc._fail(EXIT_COORDINATOR_LOST, str(exc))
+    except protocol.ProtocolError as exc:  # max_bad_messages invalid messages: say so, then exit 4
+        try:
+            protocol.send(proc.sock, protocol.error(proc.incarnation, -1, f"too many invalid messages ({exc})"))
+            time.sleep(0.2)
+        except Exception:  # noqa: BLE001 - best effort
+            pass
+        return proc._fail(EXIT_PROTOCOL, f"gave up after {proc.bad} invalid messages (last: {exc})")
     except SystemExit as exc:
         return int(exc.code or 0)
     except Exception as exc:  # report the peer's own failure to the coordinator, then exit

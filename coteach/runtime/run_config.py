@@ -14,6 +14,8 @@ from coteach.runtime.topology import check_topology
 
 
 FAULT_KINDS = ("kill", "stop", "hang", "raise", "garbage")
+#: When a drill acts: on STEP (no suffix), on the CKPT of that step (@ckpt), on its RESTORE (@restore)
+FAULT_PHASES = ("", "ckpt", "restore")
 
 
 @dataclass(frozen=True)
@@ -39,7 +41,7 @@ class RuntimeConfig:
     max_bad_messages: int = field_with(100, bounds=(1, None))
     curve: bool = False
     keys_dir: Optional[str] = None
-    faults: tuple[str, ...] = field(default=(), metadata={"help": "fault drills KIND:RANK:STEP, e.g. kill:1:5"})
+    faults: tuple[str, ...] = field(default=(), metadata={"help": "fault drills KIND:RANK:STEP[@ckpt|@restore], e.g. kill:1:5"})
 
     def validate(self) -> None:
         check_topology(self.topology, self.peers)
@@ -50,11 +52,12 @@ class RuntimeConfig:
             )
         for item in self.faults:
             parts = item.split(":")
+            step, _, phase = parts[2].partition("@") if len(parts) == 3 else ("", "", "")
             if (len(parts) != 3 or parts[0] not in FAULT_KINDS or not parts[1].isdigit()
-                    or not parts[2].isdigit() or int(parts[1]) >= self.peers):
+                    or not step.isdigit() or phase not in FAULT_PHASES or int(parts[1]) >= self.peers):
                 raise ConfigError(
-                    f"runtime.faults: {item!r} is not KIND:RANK:STEP with KIND one of "
-                    f"{', '.join(FAULT_KINDS)} and RANK < peers ({self.peers})")
+                    f"runtime.faults: {item!r} is not KIND:RANK:STEP[@PHASE] with KIND one of "
+                    f"{', '.join(FAULT_KINDS)}, RANK < peers ({self.peers}) and PHASE ckpt or restore")
         if self.curve and not self.keys_dir:
             raise ConfigError("runtime.curve: true needs runtime.keys_dir (make one with `coteach keys generate DIR`)")
 
