@@ -26,6 +26,8 @@ class ToyData:
     corrupt_fraction: float = field_with(0.3, bounds=(0.0, 1.0))
     seed: int = field_with(0, bounds=(0, None))
     step_sleep_s: float = field_with(0.0, bounds=(0.0, 10.0), help="simulated compute per step")
+    ckpt_sleep_s: float = field_with(0.0, bounds=(0.0, 10.0),
+                                     help="simulated checkpoint I/O (saving and loading a peer's state)")
 
 
 @dataclass(frozen=True)
@@ -70,9 +72,17 @@ class ToyPeer:
         return {"loss": float(loss.detach()), "kept": float(keep.mean())}
 
     def state_dict(self) -> dict[str, Any]:
+        if self.cfg.ckpt_sleep_s:
+            import time
+
+            time.sleep(self.cfg.ckpt_sleep_s)
         return {"weight": self.weight.detach().clone(), "optimizer": self.optimizer.state_dict()}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        if self.cfg.ckpt_sleep_s:
+            import time
+
+            time.sleep(self.cfg.ckpt_sleep_s)
         with torch.no_grad():
             self.weight.copy_(state["weight"])
         self.optimizer.load_state_dict(state["optimizer"])
