@@ -40,6 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     launch.add_argument("--run-dir", help="run folder (default runs/<config>-<time>)")
     launch.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR")
     launch.add_argument("--no-live", action="store_true", help="plain log lines instead of the live console")
+    launch.add_argument("--insecure", action="store_true",
+                        help="allow runtime.bind on a non-loopback address without CURVE (a trusted network only)")
     launch.add_argument("--tensorboard", action="store_true",
                         help="also log every scalar to RUN/tensorboard (needs the tensorboard package)")
     launch.set_defaults(func=_lazy("launcher.launch", "launch"))
@@ -57,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(coord)
     coord.add_argument("--bind", required=True, metavar="tcp://ADDR:PORT",
                        help="where to listen, e.g. tcp://0.0.0.0:5555 (reachable by every worker host)")
+    coord.add_argument("--insecure", action="store_true",
+                       help="listen on a non-loopback address without CURVE (refused otherwise; a trusted "
+                            "network only: see docs/security.md)")
     coord.add_argument("--steps", type=int, help="stop after this many steps (checkpoint at the end)")
     coord.add_argument("--run-dir", help="run folder (default runs/<config>-<time>)")
     coord.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR")

@@ -18,9 +18,20 @@ from coteach.runtime.config import ConfigError
 from coteach.runtime.coordinator import Coordinator, RunFailed
 from coteach.runtime.local import RunObserver, RunResult
 from coteach.runtime.run_dir import RunInfo
-from coteach.runtime.sockets import connect_address, free_tcp_port, private_ipc_dir
+from coteach.runtime.sockets import connect_address, free_tcp_port, is_loopback, private_ipc_dir
 from coteach.runtime.supervisor import LocalSupervisor
 from coteach.runtime.task import Task
+
+
+def check_bind(bind: str | None, curve: bool, insecure: bool, peers: int = 2) -> None:
+    """Refuse to listen beyond this host without CURVE unless ``insecure`` (``--insecure``) says so."""
+    if not bind or curve or insecure or is_loopback(bind):
+        return
+    raise ConfigError(
+        f"{bind} is reachable from other hosts and CURVE is off: anyone who can connect could join the run "
+        f"or feed it messages. Make keys with `coteach keys generate keys --peers {peers}` and add "
+        f"--set runtime.curve=true --set runtime.keys_dir=keys (workers: --keys), or pass --insecure "
+        f"on a network you trust (see docs/security.md)")
 
 
 def worker_command(connect: str, rank: int, run_dir: Path, task: str, cfg: Config) -> list[str]:
@@ -77,7 +88,7 @@ def _public(endpoint: str) -> str:
 
 def launch_distributed(cfg: Config, task: Task, run_dir: Path, info: RunInfo, *, steps: int | None,
                        resume: bool, observer: RunObserver, local_peers: bool = True,
-                       bind: str | None = None, telemetry=None) -> RunResult:
+                       bind: str | None = None, telemetry=None, insecure: bool = False) -> RunResult:
     """Run the coordinator here; with ``local_peers`` also start and supervise the peers.
 
     ``bind`` (default ``runtime.bind``, else a private ipc socket or a free loopback port) is where
@@ -88,6 +99,7 @@ def launch_distributed(cfg: Config, task: Task, run_dir: Path, info: RunInfo, *,
     """
     rt = cfg.run.runtime
     bind = bind or rt.bind
+    check_bind(bind, rt.curve, insecure, rt.peers)
     ipc_dir = None
     if not bind:
         if not local_peers:

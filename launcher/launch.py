@@ -40,14 +40,21 @@ class PlainLog(RunObserver):
         if (plan.step + 1) % self.every and plan.step + 1 != self.last:
             return
         losses = " ".join(
-            f"p{r['peer']}={r['loss']:.4f}(ph {r.get('loss_ph', 0):.3f} sm {r.get('loss_sm', 0):.3f} "
-            f"ss {r.get('loss_ss', 0):.3f})" for r in records)
+            f"p{r['peer']}={_num(r.get('loss'), '.4f')}(ph {_num(r.get('loss_ph', 0), '.3f')} "
+            f"sm {_num(r.get('loss_sm', 0), '.3f')} ss {_num(r.get('loss_ss', 0), '.3f')})" for r in records)
         last = self.last if self.last is not None else "?"
         print(f"step {plan.step + 1}/{last} epoch {plan.epoch} R={plan.R:.3f} "
               f"lambda2={plan.lambda2:.3f} lr={plan.lr:.2e} {losses}", file=self.stream, flush=True)
 
     def on_event(self, text: str) -> None:
         print(f"[event] {text}", file=self.stream, flush=True)
+
+
+def _num(value: Any, fmt: str) -> str:
+    """A record's number for a log line; a non-finite loss (written as null) reads "nan"."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return "nan"
+    return format(value, fmt)
 
 
 def command_line_overrides(args: argparse.Namespace) -> list[str]:
@@ -85,6 +92,10 @@ def check_run(args: argparse.Namespace) -> tuple[Config, Path, bool]:
     """Resolve the config and check what can be checked before the run folder exists."""
     cfg, run_dir, resume = resolve_config(args)
     rt = cfg.run.runtime
+    if rt.kind == "distributed" or getattr(args, "command", None) == "coordinator":
+        from launcher.distributed import check_bind
+
+        check_bind(getattr(args, "bind", None) or rt.bind, rt.curve, getattr(args, "insecure", False), rt.peers)
     if rt.curve and (rt.kind == "distributed" or getattr(args, "command", None) == "coordinator"):
         from coteach.runtime.security import load_allowlist, load_server_keys
 
@@ -273,7 +284,8 @@ def train_run(args: argparse.Namespace, cfg: Config, task, run_dir: Path, info: 
             from launcher.distributed import launch_distributed
 
             result = view.run(lambda: launch_distributed(cfg, task, run_dir, info, steps=args.steps, resume=resume,
-                                                         observer=view.observer, telemetry=view.telemetry))
+                                                         observer=view.observer, telemetry=view.telemetry,
+                                                         insecure=getattr(args, "insecure", False)))
         lines, status = _finish(view, result, run_dir, resume_cmd, cfg.task)
     for line in lines:
         print(line, flush=True)
@@ -288,13 +300,13 @@ def coordinate(args: argparse.Namespace) -> int:
     rt = cfg.run.runtime
     print(f"coteach: run folder {run_dir} (run {info.run_id}, task {cfg.task}, coordinator only, "
           f"{rt.peers} peers, topology {rt.topology}, CURVE {'on' if rt.curve else 'off'})", flush=True)
-    resume_cmd = f"coteach coordinator --resume {run_dir} --bind {args.bind}"
+    resume_cmd = f"coteach coordinator --resume {run_dir} --bind {args.bind}" + (" --insecure" if args.insecure else "")
     view = RunView(args, run_header(cfg, args, run_dir, info, "coordinator"), telemetry,
                    run_dir / "tensorboard" if getattr(args, "tensorboard", False) else None)
     with view:
         result = view.run(lambda: launch_distributed(cfg, task, run_dir, info, steps=args.steps, resume=resume,
                                                      observer=view.observer, local_peers=False, bind=args.bind,
-                                                     telemetry=view.telemetry))
+                                                     telemetry=view.telemetry, insecure=args.insecure))
         lines, status = _finish(view, result, run_dir, resume_cmd, cfg.task)
     for line in lines:
         print(line, flush=True)

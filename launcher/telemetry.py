@@ -32,6 +32,7 @@ import zmq
 from coteach.runtime.config import ConfigError
 from coteach.runtime.local import RunObserver
 from coteach.runtime.schedule import StepPlan
+from coteach.runtime.sockets import telemetry_pub
 from launcher.console import ConsoleState, clean
 
 TOPIC = b"telemetry"
@@ -69,9 +70,8 @@ class TelemetryPublisher(RunObserver):
         self.state = state if state is not None else ConsoleState()
         self._own_ctx = ctx is None
         self.ctx = zmq.Context() if ctx is None else ctx
-        self.sock = self.ctx.socket(zmq.PUB)
-        self.sock.setsockopt(zmq.SNDHWM, 1000)
-        self.sock.setsockopt(zmq.LINGER, 1000)  # the end message still goes out on close
+        # LINGER: the end message still goes out on close; MAXMSGSIZE: a PUB only receives subscriptions
+        self.sock = telemetry_pub(self.ctx, sndhwm=1000, linger_ms=1000)
         try:
             self.sock.bind(bind)
         except zmq.ZMQError as exc:

@@ -15,12 +15,11 @@ import hashlib
 import io
 import json
 import os
+import re
 import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Mapping
-
-import torch
 
 
 class CheckpointError(RuntimeError):
@@ -31,10 +30,36 @@ def sha256_bytes(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def atomic_write(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder, fsync, rename, fsync dir."""
+def _fsync_dir(path: Path) -> None:
+    dfd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
+
+
+def make_dirs(path: str | os.PathLike) -> None:
+    """``mkdir -p`` that survives a crash: every folder it creates is fsynced into its parent."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    missing = []
+    while not path.exists():
+        missing.append(path)
+        if path.parent == path:
+            break
+        path = path.parent
+    for folder in reversed(missing):
+        try:
+            folder.mkdir()
+        except FileExistsError:  # made meanwhile by another process (another peer of the host)
+            pass
+        _fsync_dir(folder.parent)
+
+
+def atomic_write(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temporary file in the same folder, fsync, rename, fsync dir
+    (and every folder made for it, into its parent)."""
+    path = Path(path)
+    make_dirs(path.parent)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
@@ -46,11 +71,7 @@ def atomic_write(path: str | os.PathLike, data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
-    dfd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
+    _fsync_dir(path.parent)
 
 
 def step_dir(run_dir: str | os.PathLike, step: int) -> Path:
@@ -59,6 +80,8 @@ def step_dir(run_dir: str | os.PathLike, step: int) -> Path:
 
 def save_state(path: str | os.PathLike, state: Mapping[str, Any]) -> str:
     """Serialise a peer state with torch.save, write it atomically, return its sha256."""
+    import torch  # here, so that reading metrics or manifests does not load torch
+
     buf = io.BytesIO()
     torch.save(dict(state), buf)
     data = buf.getvalue()
@@ -74,10 +97,28 @@ def load_state(path: str | os.PathLike, sha256: str | None = None) -> dict[str, 
         raise CheckpointError(f"{path}: checkpoint file not found") from None
     if sha256 is not None and sha256_bytes(data) != sha256:
         raise CheckpointError(f"{path}: sha256 does not match the manifest (file corrupt or replaced)")
+    import torch
+
     try:
         return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any decoding failure means a bad file
         raise CheckpointError(f"{path}: not a coteach checkpoint ({type(exc).__name__})") from None
+
+
+_SAFE_FILE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}")
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+
+
+def _int(v: Any) -> int:
+    if type(v) is not int:
+        raise TypeError(f"expected an integer, got {str(v)[:40]!r}")
+    return v
+
+
+def _str(v: Any) -> str:
+    if type(v) is not str:
+        raise TypeError(f"expected a string, got {str(v)[:40]!r}")
+    return v
 
 
 @dataclass
@@ -101,19 +142,39 @@ class Manifest:
 
     @staticmethod
     def from_json(text: str, where: str) -> "Manifest":
+        """Parse and validate a manifest (see :meth:`validate`)."""
         try:
             raw = json.loads(text)
-            peers = [PeerFile(int(p["rank"]), str(p["file"]), str(p["sha256"])) for p in raw["peers"]]
-            return Manifest(str(raw["run_id"]), int(raw["step"]), str(raw["task"]),
-                            str(raw["config_hash"]), str(raw["topology"]), peers)
+            peers = [PeerFile(_int(p["rank"]), _str(p["file"]), _str(p["sha256"])) for p in raw["peers"]]
+            manifest = Manifest(_str(raw["run_id"]), _int(raw["step"]), _str(raw["task"]),
+                                _str(raw["config_hash"]), _str(raw["topology"]), peers)
         except (ValueError, KeyError, TypeError) as exc:
             raise CheckpointError(f"{where}: malformed manifest ({exc})") from None
+        manifest.validate(where)
+        return manifest
+
+    def validate(self, where: str, peers: int | None = None) -> None:
+        """Every rank 0..n-1 listed once (n = ``peers`` if given), every file a plain name inside the
+        step folder, every hash a sha256; else a CheckpointError naming ``where``."""
+        if self.step < 0:
+            raise CheckpointError(f"{where}: manifest step {self.step} is negative")
+        ranks = sorted(p.rank for p in self.peers)
+        n = len(self.peers) if peers is None else peers
+        if ranks != list(range(n)):
+            raise CheckpointError(f"{where}: manifest lists ranks {ranks[:16]}, expected every rank of "
+                                  f"0..{n - 1} exactly once")
+        for p in self.peers:
+            if _SAFE_FILE.fullmatch(p.file) is None:
+                raise CheckpointError(f"{where}: manifest names an unsafe file {p.file[:80]!r} for rank "
+                                      f"{p.rank} (a plain file name inside the step folder is expected)")
+            if _SHA256.fullmatch(p.sha256) is None:
+                raise CheckpointError(f"{where}: manifest's sha256 for rank {p.rank} is not a sha256")
 
     def peer_path(self, run_dir: str | os.PathLike, rank: int) -> Path:
         for p in self.peers:
             if p.rank == rank:
-                if "/" in p.file or p.file.startswith("."):
-                    raise CheckpointError(f"manifest names an unsafe file {p.file!r}")
+                if _SAFE_FILE.fullmatch(p.file) is None:
+                    raise CheckpointError(f"manifest names an unsafe file {p.file[:80]!r}")
                 return step_dir(run_dir, self.step) / p.file
         raise CheckpointError(f"manifest of step {self.step} has no peer {rank}")
 
@@ -131,8 +192,16 @@ def commit_manifest(run_dir: str | os.PathLike, manifest: Manifest) -> Path:
     return path
 
 
+def committed_step(run_dir: str | os.PathLike) -> int | None:
+    """The step of the newest committed checkpoint, or None (no or an unreadable ``latest.json``)."""
+    try:
+        return read_latest(run_dir).step
+    except CheckpointError:
+        return None
+
+
 def read_latest(run_dir: str | os.PathLike) -> Manifest:
-    """The newest committed checkpoint of a run folder."""
+    """The newest committed checkpoint of a run folder (validated: see :meth:`Manifest.validate`)."""
     path = Path(run_dir) / "checkpoints" / "latest.json"
     if not path.exists():
         raise CheckpointError(f"{run_dir}: no committed checkpoint (expected {path})")

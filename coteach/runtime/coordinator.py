@@ -13,11 +13,20 @@ its missing heartbeats, a hung one by the step deadline (k x rolling median step
 floor). A fault stops the step; with restarts left, every peer restarts from the last committed
 checkpoint under a new incarnation (stale messages are dropped), else the run fails with a message
 naming the peer, the step and the cause.
+
+Hardening (docs/security.md): the coordinator never blocks on a send (REJECTs and PINGs are sent
+non-blocking and dropped when a queue is full, at most one REJECT per unknown routing id per interval;
+data sends to members wait at most ``heartbeat_timeout_s``, then fault that member); a sender that is
+not a member is read only as far as a HELLO; a member whose teaching maps are not finite or outside
+their declared bounds, or whose DONE uses the runtime's record names, is faulted by name; no
+checkpoint is committed while a peer reports non-finite losses, and a step that already has a
+committed manifest is never written again.
 """
 from __future__ import annotations
 
 import collections
 import json
+import math
 import signal
 import statistics
 import threading
@@ -30,19 +39,44 @@ from typing import Protocol, Sequence
 import zmq
 
 from coteach.runtime import protocol
-from coteach.runtime.checkpoint import CheckpointError, Manifest, PeerFile, commit_manifest, read_latest
+from coteach.runtime.checkpoint import (CheckpointError, Manifest, PeerFile, commit_manifest, committed_step,
+                                        read_latest, step_dir)
 from coteach.runtime.local import RunObserver, RunResult, check_manifest, resume_step
-from coteach.runtime.metrics import MetricsLog, step_record
+from coteach.runtime.metrics import MetricsLog, nonfinite_names, reserved_names, step_record
 from coteach.runtime.run_config import RunConfig
 from coteach.runtime.sampler import StepInputs, StepSource
 from coteach.runtime.schedule import plan_step
-from coteach.runtime.sockets import CurveKeys, coordinator_socket
+from coteach.runtime.sockets import CurveKeys, coordinator_socket, telemetry_pub
 from coteach.runtime.task import Task
 from coteach.runtime.topology import mean_maps, teachers
 
 
+#: At most one REJECT per unknown routing id per this many seconds (or half the heartbeat interval, if
+#: shorter: a peer told to retry HELLOs again after one interval); the rest are dropped silently.
+REJECT_IVL_S = 1.0
+#: How many unknown routing ids the REJECT rate limit remembers (the oldest is forgotten first).
+REJECT_MEMORY = 4096
+
+
+def max_frame_bytes(task: Task, run: RunConfig) -> int:
+    """The largest frame a peer of this run legitimately sends: its biggest teaching map at any step
+    (the maps depend on the schedule, which changes once per epoch), and at least 64 KiB, so that a
+    member's oversized header is dropped and counted by :func:`protocol.decode` instead of libzmq
+    cutting the connection (which would lose the member's messages in flight)."""
+    biggest = 16 * protocol.MAX_HEADER_BYTES
+    sched = run.schedule
+    for epoch in range(sched.epochs):
+        spec = task.exchange_spec(run.batch_size, plan_step(sched, epoch * sched.epoch_size))
+        for s in spec.values():
+            biggest = max(biggest, math.prod(s.shape) * protocol.DTYPES[s.dtype].itemsize)
+    return biggest
+
+
 class RunFailed(RuntimeError):
     """The run cannot go on (a peer failed with no restarts left, peers never joined, ...)."""
+
+
+_NO_MAPS = protocol.PEER_TO_COORD - {protocol.MAPS}
 
 
 class PeerFault(Exception):
@@ -102,13 +136,12 @@ class Coordinator:
         self.n = rt.peers
         self._own_ctx = ctx is None  # CURVE: the caller's context, where its ZAP handler already runs
         self.ctx = zmq.Context() if ctx is None else ctx
-        self.sock = coordinator_socket(self.ctx, bind, self.n, rt.heartbeat_ivl_s, rt.heartbeat_timeout_s, curve)
+        self.sock = coordinator_socket(self.ctx, bind, self.n, rt.heartbeat_timeout_s,
+                                       max_frame_bytes(task, run), curve)
         self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self.pub = None
         if telemetry_bind:
-            self.pub = self.ctx.socket(zmq.PUB)
-            self.pub.setsockopt(zmq.LINGER, 0)
-            self.pub.setsockopt(zmq.SNDHWM, 100)
+            self.pub = telemetry_pub(self.ctx, sndhwm=100, linger_ms=0)
             self.pub.bind(telemetry_bind)
         self.source = StepSource(task, run.seed, run.batch_size, run.schedule.epoch_size)
         self.slots: dict[int, Slot] = {}
@@ -120,6 +153,9 @@ class Coordinator:
         self._last_ping = 0.0
         self._ping_seq = 0
         self.relay_s: collections.deque[float] = collections.deque(maxlen=100)
+        self._rejected_at: collections.OrderedDict[bytes, float] = collections.OrderedDict()
+        self._reject_ivl_s = min(REJECT_IVL_S, rt.heartbeat_ivl_s / 2)
+        self.nonfinite: dict[int, list[str]] = {}  # rank -> its loss names that were not finite, last step
 
     # -- public -----------------------------------------------------------------------------------
     def request_stop(self) -> None:
@@ -178,6 +214,7 @@ class Coordinator:
                     self._stop_peers(f"restart after a fault ({fault})")  # remote ones rejoin when restarted
                     self._forget_peers()
                     self.step_times.clear()
+                    self.nonfinite.clear()
                     if self.supervisor is not None:
                         self.supervisor.restart_all()
         finally:
@@ -225,8 +262,11 @@ class Coordinator:
                     reason = f"the run already has its {self.n} peers"
         if reason is not None:
             self.rejected["hello"] += 1
-            self.observer.on_event(f"rejected a peer from {msg.fields['host']}: {reason}")
-            self._send(rid, protocol.reject(reason, retryable=False))
+            count = self.rejected["hello"]
+            if count <= 5 or count % 1000 == 0:  # a flood of HELLOs must not flood the console
+                self.observer.on_event(f"rejected a peer from {msg.fields['host']}: {protocol.printable(reason, 300)}"
+                                       + (f" ({count} HELLOs rejected so far)" if count > 5 else ""))
+            self._reject_stranger(rid, reason, retryable=False)
             return
         assert rank is not None
         slot = Slot(rank, rid, msg.fields["pid"], msg.fields["host"], msg.fields["device"], user_id)
@@ -243,6 +283,7 @@ class Coordinator:
                                 f"{self.run.runtime.join_timeout_s:.0f} s (is `coteach worker --connect "
                                 f"{self.endpoint}` running on every host?)")
             self._check_processes(step=-1)
+            self._ping_members()  # peers that joined early must not give up on a silent coordinator
             self._poll_once(timeout_s=0.1, step=-1, want=None, got={})
             if self._stop_requested:
                 raise RunFailed("interrupted while waiting for peers to join")
@@ -255,16 +296,53 @@ class Coordinator:
 
     # -- the message loop -------------------------------------------------------------------------
     def _send(self, rid: bytes, frames: Sequence) -> None:
+        """Data to a member: waits at most SNDTIMEO (heartbeat_timeout_s) for room in its queue."""
         try:
             protocol.send(self.sock, frames, rid)
+        except zmq.Again:  # its queue stayed full: it does not read (frozen, or hostile)
+            slot = self.by_id.get(rid)
+            if slot is not None:
+                raise PeerFault(slot.rank, -1, f"not reading: a send to it blocked for "
+                                               f"{self.run.runtime.heartbeat_timeout_s:.1f} s") from None
         except zmq.ZMQError as exc:  # ROUTER_MANDATORY: the peer is gone
             slot = self.by_id.get(rid)
             if slot is not None:
                 raise PeerFault(slot.rank, -1, f"unreachable ({exc.strerror})") from None
 
+    def _send_nowait(self, rid: bytes, frames: Sequence) -> bool:
+        """A message that may be lost (REJECT, PING, STOP): never waits; False if it was dropped."""
+        try:
+            self.sock.send_multipart([rid, *frames], flags=zmq.NOBLOCK, copy=False)
+            return True
+        except zmq.ZMQError:  # a full queue (Again) or a vanished peer (EHOSTUNREACH)
+            self.rejected["send_dropped"] += 1
+            return False
+
+    def _reject_stranger(self, rid: bytes, reason: str, retryable: bool) -> None:
+        """REJECT to a sender that is not a member: at most one per routing id per interval."""
+        now = time.monotonic()
+        last = self._rejected_at.get(rid)
+        if last is not None and now - last < self._reject_ivl_s:
+            self.rejected["reject_limited"] += 1
+            return
+        self._rejected_at[rid] = now
+        self._rejected_at.move_to_end(rid)
+        while len(self._rejected_at) > REJECT_MEMORY:
+            self._rejected_at.popitem(last=False)
+        self._send_nowait(rid, protocol.reject(reason, retryable))
+
     def _broadcast(self, frames: Sequence) -> None:
         for slot in list(self.slots.values()):
             self._send(slot.routing_id, frames)
+
+    def _ping_members(self) -> None:
+        now = time.monotonic()
+        if now - self._last_ping >= self.run.runtime.heartbeat_ivl_s:
+            self._last_ping = now
+            self._ping_seq += 1
+            frames = protocol.ping(self._ping_seq)
+            for slot in list(self.slots.values()):
+                self._send_nowait(slot.routing_id, frames)
 
     def _check_processes(self, step: int) -> None:
         if self.supervisor is None:
@@ -279,10 +357,7 @@ class Coordinator:
             if now - slot.last_seen > timeout:
                 raise PeerFault(slot.rank, step, f"no heartbeat for {now - slot.last_seen:.1f} s "
                                                  f"(stopped, frozen or unreachable)")
-        if now - self._last_ping >= self.run.runtime.heartbeat_ivl_s:
-            self._last_ping = now
-            self._ping_seq += 1
-            self._broadcast(protocol.ping(self._ping_seq))
+        self._ping_members()
 
     def _poll_once(self, timeout_s: float, step: int, want: str | None, got: dict,
                    expected: dict | None = None) -> None:
@@ -304,24 +379,28 @@ class Coordinator:
             owner = next((s for s in self.slots.values() if s.user_id == user_id), None)
             self._reject(owner, "identity", f"a message on peer {slot.rank}'s routing id with another key", step)
             return
-        try:
-            msg = protocol.decode(parts[1:], expected_arrays=expected if want == protocol.MAPS else None,
-                                  allowed_kinds=protocol.PEER_TO_COORD)
-        except protocol.ProtocolError as exc:
-            if exc.code == "version" and not is_hb:  # tell a peer of another version why, once
-                self._send(rid, protocol.reject(str(exc), retryable=False))
-            self._reject(slot, exc.code, str(exc), step)
-            return
-        if slot is None:
-            if msg.kind == protocol.HELLO and not is_hb:
-                if step >= 0:
-                    self._send(rid, protocol.reject("the run is in progress; a restart will readmit peers",
-                                                    retryable=True))
-                    self.rejected["late_hello"] += 1
-                else:
-                    self._admit(rid, msg, user_id)
-            else:
+        if slot is None:  # a stranger: read only as far as a HELLO needs, never an array table
+            if is_hb:
                 self.rejected["unknown_sender"] += 1
+                return
+            try:
+                msg = protocol.decode_stranger(parts[1:])
+            except protocol.ProtocolError as exc:
+                if exc.code == "version":  # tell a peer of another version why (rate-limited)
+                    self._reject_stranger(rid, str(exc), retryable=False)
+                self.rejected[exc.code if exc.code in ("version", "header_size") else "unknown_sender"] += 1
+                return
+            if step >= 0:
+                self._reject_stranger(rid, "the run is in progress; a restart will readmit peers", retryable=True)
+                self.rejected["late_hello"] += 1
+            else:
+                self._admit(rid, msg, user_id)
+            return
+        try:  # outside the MAPS phase no member's array table is parsed either
+            msg = protocol.decode(parts[1:], expected_arrays=expected if want == protocol.MAPS else None,
+                                  allowed_kinds=protocol.PEER_TO_COORD if want == protocol.MAPS else _NO_MAPS)
+        except protocol.ProtocolError as exc:
+            self._reject(slot, exc.code, str(exc), step)
             return
         if slot.user_id is not None and user_id is not None and user_id != slot.user_id:
             self._reject(slot, "identity", "message key differs from the peer's key", step)
@@ -330,7 +409,7 @@ class Coordinator:
         if msg.kind in (protocol.PING, protocol.PONG):
             return
         if msg.kind == protocol.ERROR:
-            raise PeerFault(slot.rank, step, f"raised {msg.fields['message']}")
+            raise PeerFault(slot.rank, step, f"raised {protocol.printable(msg.fields['message'], 500)}")
         if not protocol.is_current(msg, self.incarnation, step):
             self.rejected["stale"] += 1  # another incarnation, or a step that is not this one
             return
@@ -345,7 +424,7 @@ class Coordinator:
             return
         slot.bad += 1
         if slot.bad <= 3:
-            self.observer.on_event(f"rejected a message from peer {slot.rank} ({code}: {text[:120]})")
+            self.observer.on_event(f"rejected a message from peer {slot.rank} ({code}: {protocol.printable(text, 120)})")
         if slot.bad >= self.run.runtime.max_bad_messages:
             raise PeerFault(slot.rank, step, f"sent {slot.bad} invalid messages (last: {code})")
 
@@ -390,6 +469,7 @@ class Coordinator:
                 future = pool.submit(self.source.inputs, step + 1) if step + 1 < end else None
                 spec = self.task.exchange_spec(self.run.batch_size, plan)
                 maps = self._collect(protocol.MAPS, step, expected=spec)
+                self._check_maps(maps, spec, step)
                 t_relay = time.perf_counter()
                 for rank, slot in self.slots.items():
                     src = teachers(rt.topology, rank, self.n)
@@ -404,6 +484,7 @@ class Coordinator:
                 records = []
                 for rank in range(self.n):
                     d = dones[rank].fields
+                    self._check_losses(rank, step, d["losses"])
                     compute = d["timings"].get("teach_s", 0.0) + d["timings"].get("learn_s", 0.0)
                     records.append(step_record(plan, rank, d["losses"], compute))
                 log.write(records)
@@ -416,6 +497,28 @@ class Coordinator:
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
 
+    def _check_maps(self, maps: dict[int, protocol.Message], spec: dict, step: int) -> None:
+        """A map that is not finite or outside its declared bounds faults its sender (not its pupil)."""
+        for rank in sorted(maps):
+            for name, arr in maps[rank].arrays.items():
+                problem = spec[name].value_problem(arr)
+                if problem is not None:
+                    raise PeerFault(rank, step, f"sent teaching map {name!r} with {problem}")
+
+    def _check_losses(self, rank: int, step: int, losses: dict[str, float]) -> None:
+        """Reserved record names fault the peer; non-finite values are noted (no checkpoint meanwhile)."""
+        clash = reserved_names(losses)
+        if clash:
+            raise PeerFault(rank, step, f"reported losses named {clash}, the runtime's own record keys")
+        bad = nonfinite_names(losses)
+        if bad and rank not in self.nonfinite:
+            self.observer.on_event(f"peer {rank} reports non-finite {', '.join(bad)} at step {step} "
+                                   f"(diverged?); no checkpoint is committed while it does")
+        if bad:
+            self.nonfinite[rank] = bad
+        else:
+            self.nonfinite.pop(rank, None)
+
     def _publish(self, step: int, records: list[dict], wall: float, relay: float) -> None:
         if self.pub is None:
             return
@@ -427,7 +530,19 @@ class Coordinator:
             pass
 
     # -- checkpoints --------------------------------------------------------------------------------
-    def _checkpoint(self, step: int) -> Path:
+    def _checkpoint(self, step: int) -> Path | None:
+        """Commit a checkpoint of ``step`` and return its manifest; or return the newest committed
+        manifest (None if there is none) without writing anything when ``step`` is committed already
+        (a resume of a finished run, or a stop right after a restore: the committed step's files are
+        never rewritten) or a peer reports non-finite losses."""
+        done = committed_step(self.run_dir)
+        committed = None if done is None else step_dir(self.run_dir, done) / "manifest.json"
+        if done == step:
+            return committed
+        if self.nonfinite:
+            ranks = ", ".join(f"peer {r} ({', '.join(v)})" for r, v in sorted(self.nonfinite.items()))
+            self.observer.on_event(f"no checkpoint at step {step}: non-finite losses from {ranks}")
+            return committed
         rels = {r: f"checkpoints/step_{step:08d}/peer{r}.pt" for r in range(self.n)}
         for rank, slot in self.slots.items():
             self._send(slot.routing_id, protocol.ckpt(self.incarnation, step, rels[rank]))
@@ -455,8 +570,6 @@ class Coordinator:
         return [self.config_hash, self.wire_hash]
 
     def _stop_peers(self, reason: str) -> None:
+        frames = protocol.stop(protocol.printable(reason, protocol.MAX_REASON_BYTES // 2))
         for slot in list(self.slots.values()):
-            try:
-                protocol.send(self.sock, protocol.stop(reason), slot.routing_id)
-            except zmq.ZMQError:
-                pass
+            self._send_nowait(slot.routing_id, frames)

@@ -22,9 +22,9 @@ from typing import Callable, Sequence
 
 import torch
 
-from coteach.runtime.checkpoint import (CheckpointError, Manifest, PeerFile, commit_manifest, read_latest,
-                                        save_state, step_dir)
-from coteach.runtime.metrics import MetricsLog, step_record
+from coteach.runtime.checkpoint import (CheckpointError, Manifest, PeerFile, commit_manifest, committed_step,
+                                        read_latest, save_state, step_dir)
+from coteach.runtime.metrics import MetricsLog, nonfinite_names, step_record
 from coteach.runtime.run_config import RunConfig, peer_seed
 from coteach.runtime.sampler import StepSource
 from coteach.runtime.schedule import StepPlan, plan_step
@@ -108,12 +108,23 @@ class LocalRuntime:
                 warm_start(peer, run.init_from, rank)
         self.source = StepSource(task, run.seed, run.batch_size, run.schedule.epoch_size)
         self._stop_requested = False
+        self.nonfinite: set[int] = set()  # ranks whose last losses were not finite
 
     def request_stop(self) -> None:
         """Finish the current step, checkpoint, and return (what Ctrl-C does)."""
         self._stop_requested = True
 
-    def checkpoint(self, step: int) -> Path:
+    def checkpoint(self, step: int) -> Path | None:
+        """Write and commit a checkpoint of ``step``; as the coordinator, never rewrite a committed step
+        (a resume of a finished run) and commit nothing while a peer's losses are not finite."""
+        done = committed_step(self.run_dir)
+        committed = None if done is None else step_dir(self.run_dir, done) / "manifest.json"
+        if done == step:
+            return committed
+        if self.nonfinite:
+            self.observer.on_event(f"no checkpoint at step {step}: non-finite losses from peer(s) "
+                                   f"{sorted(self.nonfinite)}")
+            return committed
         path = write_checkpoint(self.run_dir, step, self.run_id, self.task.name, self.config_hash,
                                 self.run.runtime.topology, [p.state_dict() for p in self.peers])
         self.observer.on_event(f"checkpoint at step {step}: {path.parent}")
@@ -168,6 +179,10 @@ class LocalRuntime:
                     t = time.perf_counter()
                     scalars = peer.learn(taught[rank], plan)
                     times[rank] += time.perf_counter() - t
+                    if nonfinite_names(scalars):
+                        self.nonfinite.add(rank)
+                    else:
+                        self.nonfinite.discard(rank)
                     records.append(step_record(plan, rank, scalars, times[rank]))
                 log.write(records)
                 result.final = records

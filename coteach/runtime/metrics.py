@@ -1,7 +1,9 @@
 """``metrics.jsonl``: one JSON object per peer per step, the same from every runtime.
 
-Keys: ``step``, ``epoch``, ``peer``, ``R``, ``lambda2``, ``lr``, ``step_time_s``, and every scalar the
-task's ``learn`` returned (``loss``, ``loss_ph``, ``loss_sm``, ``loss_ss``, statistics...).
+Keys: ``step``, ``epoch``, ``peer``, ``R``, ``lambda2``, ``lr``, ``step_time_s`` (the runtime's own:
+:data:`RECORD_KEYS`, which a task's scalars may not use), and every scalar the task's ``learn``
+returned (``loss``, ``loss_ph``, ``loss_sm``, ``loss_ss``, statistics...); a scalar that is not finite
+is written as null. A resume tolerates a torn last line (a crash in the middle of a write).
 """
 from __future__ import annotations
 
@@ -11,11 +13,36 @@ import os
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
+from coteach.runtime.checkpoint import atomic_write
 from coteach.runtime.schedule import StepPlan
+
+
+#: The record keys the runtime writes itself; a task's scalars (a DONE's losses) may not use them.
+RECORD_KEYS = frozenset({"step", "epoch", "peer", "R", "lambda2", "lr", "step_time_s"})
+
+
+def reserved_names(scalars: Mapping[str, Any]) -> list[str]:
+    """The names in ``scalars`` that would overwrite the runtime's own record keys."""
+    return sorted(set(scalars) & RECORD_KEYS)
+
+
+def nonfinite_names(scalars: Mapping[str, Any]) -> list[str]:
+    """The names in ``scalars`` whose value is not a finite number."""
+    out = []
+    for k, v in scalars.items():
+        try:
+            if not math.isfinite(float(v)):
+                out.append(k)
+        except (TypeError, ValueError):
+            out.append(k)
+    return sorted(out)
 
 
 def step_record(plan: StepPlan, peer: int, scalars: Mapping[str, float], step_time_s: float,
                 **extra: float) -> dict[str, Any]:
+    clash = reserved_names(scalars)
+    if clash:
+        raise ValueError(f"peer {peer}'s scalars use the runtime's record key(s) {clash}")
     rec: dict[str, Any] = {"step": plan.step, "epoch": plan.epoch, "peer": peer,
                            "R": plan.R, "lambda2": plan.lambda2, "lr": plan.lr,
                            "step_time_s": round(step_time_s, 6)}
@@ -32,8 +59,8 @@ class MetricsLog:
         self.path = Path(run_dir) / "metrics.jsonl"
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if resume_step is not None and self.path.exists():
-            kept = [r for r in read_metrics(self.path) if r["step"] < resume_step]
-            self.path.write_text("".join(json.dumps(r) + "\n" for r in kept), encoding="utf-8")
+            kept = [r for r in read_metrics(self.path) if isinstance(r["step"], int) and r["step"] < resume_step]
+            atomic_write(self.path, "".join(json.dumps(r) + "\n" for r in kept).encode("utf-8"))
         elif resume_step is None:
             self.path.write_text("", encoding="utf-8")
         self._fh = open(self.path, "a", encoding="utf-8")
@@ -47,11 +74,28 @@ class MetricsLog:
         self._fh.close()
 
 
+class MetricsError(ValueError):
+    """metrics.jsonl holds a line that is not a JSON object (other than a torn last line)."""
+
+
 def read_metrics(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """Every record of a metrics.jsonl; a torn last line (no newline, not JSON) is left out."""
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        lines = fh.read().split("\n")
     out = []
-    with open(path, encoding="utf-8") as fh:
-        for line in fh:
-            line = line.strip()
-            if line:
-                out.append(json.loads(line))
+    last = len(lines) - 1  # the text after the final newline: empty, or a line whose write was cut short
+    for i, line in enumerate(lines):
+        line = line.strip()
+        if not line:
+            continue
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            if i == last:
+                break
+            raise MetricsError(f"{path}: line {i + 1} is not valid JSON") from None
+        if not isinstance(rec, dict) or (i != last and "step" not in rec):
+            raise MetricsError(f"{path}: line {i + 1} is not a metrics record")
+        if isinstance(rec, dict) and "step" in rec:
+            out.append(rec)
     return out

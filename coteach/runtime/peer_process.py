@@ -118,7 +118,8 @@ class Heartbeat(threading.Thread):
     def __init__(self, ctx: zmq.Context, opts: PeerOptions, routing_id: bytes):
         super().__init__(daemon=True, name="coteach-heartbeat")
         self.sock = peer_socket(ctx, opts.connect, routing_id + b"/hb", opts.heartbeat_ivl_s,
-                                opts.heartbeat_timeout_s, opts.curve)
+                                opts.heartbeat_timeout_s, opts.curve,
+                                max_frame=protocol.MAX_HEADER_BYTES)  # it is sent nothing
         self.ivl = opts.heartbeat_ivl_s
         self.stopped = threading.Event()
 
@@ -152,6 +153,7 @@ class PeerProcess:
         self.run: RunConfig | None = None
         self.rank = -1
         self.faults: dict[tuple[int, int, str], str] = {}
+        self._poison: str | None = None  # a nan / nanloss drill for the step in progress
 
     # -- receiving ------------------------------------------------------------------------------
     def _recv(self, timeout_s: float) -> protocol.Message:
@@ -269,6 +271,8 @@ class PeerProcess:
         self._drill("step", plan.step, 0)
         t0 = time.perf_counter()
         maps = self.peer.teach(batch, theta, plan)
+        if self._poison == "nan":  # fault drill: a diverged (or malicious) member's maps
+            maps = {k: np.full_like(v, np.nan) if v.dtype.kind == "f" else v for k, v in maps.items()}
         t1 = time.perf_counter()
         protocol.send(self.sock, protocol.maps(self.incarnation, plan.step, maps))
         while True:
@@ -282,6 +286,9 @@ class PeerProcess:
         t2 = time.perf_counter()
         _check_arrays(msg.arrays, self.task.exchange_spec(bs, plan), "TEACH")
         scalars = self.peer.learn(msg.arrays, plan)
+        if self._poison == "nanloss":  # fault drill: a diverged member's loss
+            scalars = dict(scalars, loss=float("nan"))
+        self._poison = None
         t3 = time.perf_counter()
         protocol.send(self.sock, protocol.done(self.incarnation, plan.step, scalars,
                                                {"teach_s": t1 - t0, "wait_s": t2 - t1, "learn_s": t3 - t2}))
@@ -301,6 +308,8 @@ class PeerProcess:
         if kind == "garbage":
             assert self.run is not None
             self._send_garbage(plan_step(self.run.schedule, step))
+        elif kind in ("nan", "nanloss"):
+            self._poison = kind
         else:
             inject_fault(kind)
 

@@ -65,6 +65,13 @@ alphabet, numbers finite and in range); the array table (names, dtype allow-list
 declared size bounds); the exact frame count; each frame's byte count ``== prod(shape) * itemsize``;
 the names, dtypes and shapes of ``expected_arrays``; WELCOME's config (utf-8, bound, hash).
 
+Dims are capped (each <= ``MAX_DIM``; the element count, zero dims counted as 1, <= ``MAX_ELEMENTS``)
+before numpy sees a shape, and any unexpected error inside :func:`decode` becomes a ProtocolError.
+A sender that is not a member of the run (a *stranger*) is read with :func:`decode_stranger`: one
+frame of at most ``MAX_HELLO_BYTES``, a HELLO or nothing; its arrays are never looked at. Members
+outside the MAPS phase are decoded without MAPS among the allowed kinds, so no array table of theirs is
+parsed without the task's exact expected shapes either.
+
 Every failure raises :class:`ProtocolError` with a short stable ``code`` (see :data:`ERROR_CODES`)
 so that callers can count rejections by code; its reason never echoes more than a few bytes of the
 input. :func:`encode` applies the same rules to what it sends, so an invalid message never leaves.
@@ -121,12 +128,15 @@ MAX_ARRAYS = 64                      # arrays in one message
 MAX_ARRAY_BYTES = 256 * 1024 * 1024  # one array
 MAX_MESSAGE_BYTES = 1024 * 1024 * 1024  # all arrays of one message together
 MAX_NDIM = 6
+MAX_DIM = 2**31 - 1                  # one dim
+MAX_ELEMENTS = MAX_ARRAY_BYTES       # elements of one array, zero dims counted as 1 (see _parse_table)
 MAX_CONFIG_BYTES = 256 * 1024        # WELCOME's config frame
 MAX_SCALARS = 64                     # entries in DONE's losses / timings
 MAX_NAME_CHARS = 64                  # array names, loss names, task, run_id
 MAX_REASON_BYTES = 1024              # REJECT / STOP reason
 MAX_ERROR_BYTES = 2048               # ERROR message
 MAX_PATH_BYTES = 1024
+MAX_HELLO_BYTES = 1024               # a HELLO's one frame (what a stranger may make the coordinator read)
 MAX_PEERS = 1024
 
 _MAX_CONTAINER = 64                  # msgpack max_array_len / max_map_len
@@ -541,8 +551,12 @@ def _parse_table(kind: str, table: Any) -> list[tuple[str, np.dtype, tuple[int, 
             raise ProtocolError(
                 f"array {name!r}: shape {_short(shape)} is not a list of <= {MAX_NDIM} dims", "shape"
             )
-        if any(type(d) is not int or d < 0 for d in shape):
+        if any(type(d) is not int or not 0 <= d <= MAX_DIM for d in shape):
             raise ProtocolError(f"array {name!r}: shape {_short(shape)} has a bad dim", "shape")
+        # Cap the element count as if every zero dim were 1: an empty array of shape [0, 2**40] passes
+        # the byte count but numpy cannot make it (its dims multiply beyond intp).
+        if math.prod(max(d, 1) for d in shape) > MAX_ELEMENTS:
+            raise ProtocolError(f"array {name!r}: shape {_short(shape)} has too many elements", "shape")
         wire = DTYPES[dtype_name]
         nbytes = math.prod(shape) * wire.itemsize  # Python ints: no overflow
         if nbytes > MAX_ARRAY_BYTES:
@@ -583,6 +597,19 @@ def decode(
     ``allowed_kinds`` restricts the kinds accepted here (e.g. :data:`PEER_TO_COORD`).
     Raises :class:`ProtocolError` and nothing else, whatever the input.
     """
+    try:
+        return _decode(frames, expected_arrays, allowed_kinds)
+    except ProtocolError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a bug here must not become a crash of the receiver
+        raise ProtocolError(f"undecodable message ({type(exc).__name__})", "header") from None
+
+
+def _decode(
+    frames: Sequence[Any],
+    expected_arrays: Mapping[str, ArraySpec] | None,
+    allowed_kinds: Iterable[str] | None,
+) -> Message:
     if not isinstance(frames, (list, tuple)) or not 1 <= len(frames) <= 1 + MAX_ARRAYS:
         count = len(frames) if isinstance(frames, (list, tuple)) else type(frames).__name__
         raise ProtocolError(f"{count} frames, expected 1 to {1 + MAX_ARRAYS}", "frames")
@@ -629,10 +656,13 @@ def decode(
                     f"array {name!r}: {buf.nbytes} bytes, {wire.name}{list(shape)} needs {nbytes}",
                     "nbytes",
                 )
-            arr = np.frombuffer(buf, dtype=wire, count=math.prod(shape)).reshape(shape)
-            if not arr.flags.aligned:
-                arr = arr.copy()
-            arr.flags.writeable = False
+            try:  # cannot fail after the checks above; never let numpy's error escape as another type
+                arr = np.frombuffer(buf, dtype=wire, count=math.prod(shape)).reshape(shape)
+                if not arr.flags.aligned:
+                    arr = arr.copy()
+                arr.flags.writeable = False
+            except (ValueError, TypeError, MemoryError) as exc:
+                raise ProtocolError(f"array {name!r}: {type(exc).__name__}", "shape") from None
             arrays[name] = arr
         return Message(kind, fields, arrays)
 
@@ -642,6 +672,34 @@ def decode(
     if kind == WELCOME:
         fields["config"] = _decode_config(buffers[1], fields["config_hash"])
     return Message(kind, fields)
+
+
+def decode_stranger(frames: Sequence[Any]) -> Message:
+    """What the coordinator reads from a sender that is not a member: a HELLO and nothing else.
+
+    One frame of at most :data:`MAX_HELLO_BYTES`, checked before msgpack sees it; no array table is
+    ever parsed for a stranger. Raises :class:`ProtocolError` (``frames``, ``header_size``, ``unexpected``,
+    ...) for anything else.
+    """
+    if not isinstance(frames, (list, tuple)) or len(frames) != 1:
+        count = len(frames) if isinstance(frames, (list, tuple)) else type(frames).__name__
+        raise ProtocolError(f"{count} frames from a stranger, a HELLO has 1", "frames")
+    size = _as_buffer(frames[0]).nbytes
+    if size > MAX_HELLO_BYTES:
+        raise ProtocolError(f"{size} bytes from a stranger > {MAX_HELLO_BYTES} (a HELLO)", "header_size")
+    return decode(frames, allowed_kinds=(HELLO,))
+
+
+_UNPRINTABLE = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f\u2028\u2029\u202a-\u202e\u2066-\u2069]")
+
+
+def printable(text: str, limit: int = MAX_ERROR_BYTES) -> str:
+    """Text from the wire made safe to print: control characters (terminal escapes, carriage returns,
+    bidi overrides) shown as ``\\xNN``, newlines and tabs as spaces, at most ``limit`` characters."""
+    text = str(text).replace("\n", " ").replace("\t", " ")
+    text = _UNPRINTABLE.sub(lambda m: f"\\x{ord(m.group()):02x}" if ord(m.group()) < 256
+                            else f"\\u{ord(m.group()):04x}", text)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _decode_config(buf: memoryview, expected_hash: str) -> str:

@@ -13,7 +13,7 @@ from coteach.runtime.schedule import ScheduleConfig
 from coteach.runtime.topology import check_topology
 
 
-FAULT_KINDS = ("kill", "stop", "hang", "raise", "garbage")
+FAULT_KINDS = ("kill", "stop", "hang", "raise", "garbage", "nan", "nanloss")
 #: When a drill acts: on STEP (no suffix), on the CKPT of that step (@ckpt), on its RESTORE (@restore)
 FAULT_PHASES = ("", "ckpt", "restore")
 

@@ -1,13 +1,27 @@
 """ZeroMQ sockets of the runtime, with the options DESIGN section 4 decided, and endpoint helpers.
 
-- coordinator: ROUTER with ROUTER_MANDATORY, ROUTER_HANDOVER, LINGER 0, bounded HWM and MAXMSGSIZE,
-  ZMTP heartbeats; telemetry on a separate PUB socket;
-- peer: DEALER with IMMEDIATE, LINGER 0, ZMTP heartbeats and reconnect back-off.
+- coordinator: ROUTER with ROUTER_MANDATORY, LINGER 0, bounded HWM, MAXMSGSIZE from what the task's
+  peers can send, a send timeout (a member whose queue stays full is a fault), TCP keepalives and
+  **no ZMTP heartbeats of its own** (see below); ROUTER_HANDOVER only without CURVE;
+- peer: DEALER with IMMEDIATE, LINGER 0, ZMTP heartbeats (with a TTL, so the coordinator's side drops
+  a silent peer's connection) and reconnect back-off;
+- telemetry: PUB sockets receive only subscriptions, so their MAXMSGSIZE is tiny (:func:`telemetry_pub`);
 - CURVE (optional): the coordinator is a CURVE server whose ZAP handler admits only allow-listed
-  client keys (:mod:`coteach.runtime.security`).
+  client keys (:mod:`coteach.runtime.security`); ZAP is enforced (ZAP_ENFORCE_DOMAIN).
+
+Why the ROUTER sends no ZMTP heartbeats: libzmq 4.3.5 (the newest release) aborts the process with
+``Assertion failed: !_io_error (src/stream_engine_base.cpp:310)`` when a connection whose input is
+stopped (its receive pipe is full: a stranger flooding faster than the coordinator reads) is closed by
+the other side, and the connection's ZMTP heartbeat timer fires afterwards: ``in_event`` on the hang-up
+sets ``_io_error`` without tearing the engine down, and ``timer_event`` calls ``out_event``, which
+asserts (libzmq issue 4841; the proposed patch, PR 4852, was not merged). Without HEARTBEAT_IVL on the
+ROUTER there is no such timer, so no sequence of messages and disconnects reaches that assert. Peer
+liveness is the application's PING on every peer's ``/hb`` socket; dead TCP connections of strangers
+are dropped by kernel keepalives.
 """
 from __future__ import annotations
 
+import ipaddress
 import os
 import socket as pysocket
 import tempfile
@@ -18,7 +32,10 @@ import zmq
 
 from coteach.runtime import protocol
 
-MAX_MESSAGE_BYTES = protocol.MAX_MESSAGE_BYTES + 64 * 1024
+#: The largest frame a peer accepts: one array, WELCOME's config or a header (MAXMSGSIZE is per frame).
+PEER_MAX_FRAME = max(protocol.MAX_ARRAY_BYTES, protocol.MAX_CONFIG_BYTES, protocol.MAX_HEADER_BYTES)
+#: What a telemetry PUB socket may receive: a subscription (ZMTP 3.0: one byte plus the topic).
+TELEMETRY_MAX_SUBSCRIPTION = 256
 
 
 @dataclass(frozen=True)
@@ -36,31 +53,56 @@ def _heartbeats(sock: zmq.Socket, ivl_s: float, timeout_s: float) -> None:
     sock.setsockopt(zmq.HEARTBEAT_TTL, max(100, int(timeout_s * 1000)))
 
 
-def coordinator_socket(ctx: zmq.Context, endpoint: str, peers: int, ivl_s: float, timeout_s: float,
+def _keepalive(sock: zmq.Socket, timeout_s: float) -> None:
+    idle = max(1, int(timeout_s))
+    sock.setsockopt(zmq.TCP_KEEPALIVE, 1)
+    sock.setsockopt(zmq.TCP_KEEPALIVE_IDLE, idle)
+    sock.setsockopt(zmq.TCP_KEEPALIVE_INTVL, idle)
+    sock.setsockopt(zmq.TCP_KEEPALIVE_CNT, 3)
+
+
+def coordinator_socket(ctx: zmq.Context, endpoint: str, peers: int, timeout_s: float, max_frame: int,
                        curve: CurveKeys | None = None) -> zmq.Socket:
+    """The coordinator's ROUTER. ``max_frame``: the largest frame a peer legitimately sends (its
+    biggest teaching map, at least a header); ``timeout_s``: how long a blocking send may wait."""
     sock = ctx.socket(zmq.ROUTER)
     sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
-    sock.setsockopt(zmq.ROUTER_HANDOVER, 1)
+    # Handover lets a reconnecting peer take its routing id back; with CURVE a member with another
+    # valid key could use it to take a slot's traffic, so it is off there (the slot's key is checked).
+    sock.setsockopt(zmq.ROUTER_HANDOVER, 0 if curve is not None else 1)
     sock.setsockopt(zmq.LINGER, 0)
     sock.setsockopt(zmq.SNDHWM, max(16, 8 * peers))
     sock.setsockopt(zmq.RCVHWM, max(16, 8 * peers))
-    sock.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
-    _heartbeats(sock, ivl_s, timeout_s)
+    sock.setsockopt(zmq.MAXMSGSIZE, max(int(max_frame), protocol.MAX_HEADER_BYTES))
+    sock.setsockopt(zmq.SNDTIMEO, max(1, int(timeout_s * 1000)))
+    _keepalive(sock, timeout_s)
     if curve is not None:
         sock.setsockopt(zmq.CURVE_SERVER, 1)
         sock.setsockopt(zmq.CURVE_SECRETKEY, curve.secret)
         sock.setsockopt(zmq.CURVE_PUBLICKEY, curve.public)
+        sock.setsockopt(zmq.ZAP_DOMAIN, b"coteach")
+        sock.setsockopt(zmq.ZAP_ENFORCE_DOMAIN, 1)  # no ZAP handler: no connection (never allow-all)
     sock.bind(endpoint)
     return sock
 
 
+def telemetry_pub(ctx: zmq.Context, sndhwm: int, linger_ms: int) -> zmq.Socket:
+    """A telemetry PUB socket (not bound yet): it only ever receives subscriptions, so MAXMSGSIZE is tiny."""
+    sock = ctx.socket(zmq.PUB)
+    sock.setsockopt(zmq.SNDHWM, sndhwm)
+    sock.setsockopt(zmq.LINGER, linger_ms)
+    sock.setsockopt(zmq.MAXMSGSIZE, TELEMETRY_MAX_SUBSCRIPTION)
+    return sock
+
+
 def peer_socket(ctx: zmq.Context, endpoint: str, routing_id: bytes, ivl_s: float, timeout_s: float,
-                curve: CurveKeys | None = None) -> zmq.Socket:
+                curve: CurveKeys | None = None, max_frame: int = PEER_MAX_FRAME) -> zmq.Socket:
+    """A peer's DEALER (its heartbeat socket receives nothing: pass ``max_frame`` = a header)."""
     sock = ctx.socket(zmq.DEALER)
     sock.setsockopt(zmq.ROUTING_ID, routing_id)
     sock.setsockopt(zmq.LINGER, 0)
     sock.setsockopt(zmq.IMMEDIATE, 1)
-    sock.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
+    sock.setsockopt(zmq.MAXMSGSIZE, max_frame)
     sock.setsockopt(zmq.RECONNECT_IVL, 100)
     sock.setsockopt(zmq.RECONNECT_IVL_MAX, 2000)
     _heartbeats(sock, ivl_s, timeout_s)
@@ -84,6 +126,21 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
     with pysocket.socket(pysocket.AF_INET, pysocket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
+
+
+def is_loopback(endpoint: str) -> bool:
+    """Whether ``endpoint`` is reachable from this host only (ipc, inproc, or tcp on a loopback address)."""
+    if not endpoint.startswith("tcp://"):
+        return endpoint.startswith(("ipc://", "inproc://"))
+    host = endpoint[len("tcp://"):].rsplit(":", 1)[0].strip("[]")
+    if ";" in host:  # tcp://SOURCE;DEST: the bound side is the last
+        host = host.rsplit(";", 1)[1]
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # "*", an interface name, a host name: may be reachable from elsewhere
+        return False
 
 
 def connect_address(bind: str) -> str:

@@ -13,7 +13,9 @@ The runtime knows nothing about what the arrays mean. It asks the task for:
      :mod:`coteach.runtime.topology`), computes its loss, updates its weights and returns scalars.
 
 - :meth:`Task.exchange_spec`: the exact names, dtypes and shapes of the teaching maps for a step, so
-  that the distributed runtime can validate every map that arrives on a socket.
+  that the distributed runtime can validate every map that arrives on a socket; a map's spec may
+  declare the range of its values (``bounds``). Before relaying, the coordinator faults the sender of
+  a float map with a value that is not finite or outside its bounds.
 
 Both runtimes (in-process and distributed) drive the same :class:`TaskPeer` code with the same
 arrays, which is what makes them equal step for step.
@@ -32,10 +34,29 @@ Arrays = dict[str, np.ndarray]
 
 @dataclass(frozen=True)
 class ArraySpec:
-    """Expected dtype and exact shape of one named array."""
+    """Expected dtype and exact shape of one named array, and for teaching maps optionally the
+    inclusive range ``bounds`` of their values (e.g. ``(0.0, 1.0)`` for probabilities)."""
 
     dtype: str
     shape: tuple[int, ...]
+    bounds: tuple[float, float] | None = None
+
+    def value_problem(self, array: np.ndarray) -> str | None:
+        """Why ``array``'s values are unacceptable (a float that is not finite, or one outside
+        ``bounds``), or None. Used on teaching maps before they are relayed to another peer."""
+        if array.size == 0:
+            return None
+        if self.bounds is not None:
+            lo, hi = self.bounds
+            a_min, a_max = array.min(), array.max()  # NaN propagates: it fails both comparisons
+            if not (a_min >= lo and a_max <= hi):
+                if array.dtype.kind == "f" and not np.isfinite(array).all():
+                    return "values that are not finite (NaN or inf)"
+                return f"values in [{float(a_min):g}, {float(a_max):g}], outside the declared [{lo:g}, {hi:g}]"
+            return None
+        if array.dtype.kind == "f" and not np.isfinite(array).all():
+            return "values that are not finite (NaN or inf)"
+        return None
 
     def check(self, name: str, array: np.ndarray) -> None:
         if array.dtype != np.dtype(self.dtype) or tuple(array.shape) != self.shape:

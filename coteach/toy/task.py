@@ -121,7 +121,7 @@ class ToyTask:
         return {"jitter": ArraySpec("float32", (batch_size, self.cfg.dim))}
 
     def exchange_spec(self, batch_size: int, plan: StepPlan) -> dict[str, ArraySpec]:
-        return {"suspicion": ArraySpec("float16", (batch_size,))}
+        return {"suspicion": ArraySpec("float16", (batch_size,), bounds=(0.0, 1.0))}
 
     def make_peer(self, rank: int, seed: int, device: str = "cpu") -> ToyPeer:
         return ToyPeer(self.cfg, seed, device)

@@ -1,0 +1,286 @@
+"""Issue 13: one stranger's message must never stop a run; a poisoned member is faulted by name; safe
+defaults; joining and durability. Runs over TCP loopback with the toy task."""
+from __future__ import annotations
+
+import io
+import itertools
+import json
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zmq
+
+from coteach.runtime import protocol
+from coteach.runtime.checkpoint import CheckpointError, Manifest, PeerFile, read_latest, step_dir
+from coteach.runtime.coordinator import Coordinator, PeerFault, RunFailed, max_frame_bytes
+from coteach.runtime.local import LocalRuntime
+from coteach.runtime.metrics import MetricsError, read_metrics
+from coteach.runtime.run_dir import create_run_dir
+from coteach.runtime.sockets import is_loopback
+from launcher.distributed import launch_distributed
+from launcher.launch import PlainLog
+from tests.launcher.procs import COTEACH, FAST, ROOT, TOY, Procs, assert_none_left, trace
+from tests.runtime.strangers import Stranger, bad_version_hello, huge_dim_maps
+from tests.runtime.test_distributed import Recorder, losses, run_distributed, toy_config
+
+STEPS = 40
+#: The toy run the attacks run against: over TCP, slow enough for an attack to overlap its steps.
+TCP_RUN = ["--set", "runtime.transport=tcp", "--set", "toy.step_sleep_s=0.05", "--steps", str(STEPS), "--no-live"]
+ENDPOINT = r"coordinator at (tcp://127\.0\.0\.1:\d+)"
+
+
+@pytest.fixture(scope="module")
+def clean_trace(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("clean") / "run"
+    done = subprocess.run([*COTEACH, "launch", "--config", TOY, "--run-dir", str(run_dir), *TCP_RUN, *FAST],
+                          capture_output=True, text=True, timeout=180, cwd=ROOT)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    recs = trace(run_dir)
+    assert len(recs) == 2 * STEPS
+    return recs
+
+
+def _attacked_run(tmp_path, clean_trace, attack) -> str:
+    """Launch the toy run over TCP, run ``attack(endpoint)`` once the coordinator listens; the run must
+    exit 0 with the clean run's trace. Returns the launcher's output."""
+    procs = Procs(tmp_path / "logs")
+    try:
+        procs.start("launch", [*COTEACH, "launch", "--config", TOY, "--run-dir", str(tmp_path / "run"),
+                               *TCP_RUN, *FAST])
+        endpoint = procs.wait_for("launch", ENDPOINT, 90).group(1)
+        attack(endpoint)
+        rc = procs.wait("launch", timeout=180)
+        log = procs.log("launch")
+        assert rc == 0, log[-4000:]
+        assert f"done after {STEPS} steps" in log
+        assert trace(tmp_path / "run") == clean_trace
+        return log
+    finally:
+        procs.kill_all()
+        assert_none_left(str(tmp_path))
+
+
+def test_a_map_with_dims_numpy_cannot_multiply_does_not_kill_the_coordinator(tmp_path, clean_trace):
+    with pytest.raises(protocol.ProtocolError, match="shape"):
+        protocol.decode(huge_dim_maps())
+
+    def attack(endpoint):
+        Stranger(endpoint, lambda: itertools.repeat(huge_dim_maps(), 2000), seconds=10).start().join()
+
+    _attacked_run(tmp_path, clean_trace, attack)
+
+
+def test_a_stranger_flooding_hellos_without_reading_neither_hangs_nor_aborts_the_run(tmp_path, clean_trace):
+    """1,000,000 HELLOs of another protocol version from a DEALER that never reads (RCVHWM 1, a small
+    RCVBUF), then a disconnect while the run goes on (once during the join, once during the steps)."""
+
+    def attack(endpoint):
+        for _ in range(2):
+            Stranger(endpoint, lambda: itertools.repeat([bad_version_hello()], 1_000_000), seconds=2.5).start().join()
+
+    log = _attacked_run(tmp_path, clean_trace, attack)
+    assert "version" in log and "reject_limited" in log  # counted, and most REJECTs never sent
+
+
+# --------------------------------------------------------------------------------------------------
+# A member is a fault of its own, not poison
+
+
+def test_a_peer_sending_nan_maps_is_faulted_by_name(tmp_path):
+    with pytest.raises(RunFailed, match=r"peer 1 failed at step 3: sent teaching map 'suspicion' with values "
+                                        r"that are not finite"):
+        run_distributed(toy_config(faults=["nan:1:3"]), tmp_path / "run")
+    # its pupil never learnt from them
+    recs = read_metrics(tmp_path / "run" / "metrics.jsonl")
+    assert max(r["step"] for r in recs) == 2
+
+
+def test_a_nan_loss_is_logged_in_plain_mode_and_no_checkpoint_is_committed_meanwhile(tmp_path):
+    out = io.StringIO()
+
+    class Plain(PlainLog, Recorder):
+        def __init__(self):
+            PlainLog.__init__(self, stream=out)
+            Recorder.__init__(self)
+
+        def on_event(self, text):
+            PlainLog.on_event(self, text)
+            Recorder.on_event(self, text)
+
+    result = run_distributed(toy_config(faults=["nanloss:0:3"], checkpoint_every=2), tmp_path / "run",
+                             steps=8, observer=Plain())
+    assert result.steps_done == 8
+    text = out.getvalue()
+    assert "step 4/8" in text and "p0=nan" in text, text
+    assert "no checkpoint at step 4: non-finite losses from peer 0 (loss)" in text
+    assert not (step_dir(tmp_path / "run", 4) / "manifest.json").exists()
+    assert (step_dir(tmp_path / "run", 6) / "manifest.json").exists()
+    recs = read_metrics(tmp_path / "run" / "metrics.jsonl")
+    assert [r["loss"] for r in recs if r["step"] == 3 and r["peer"] == 0] == [None]
+
+
+def test_reserved_record_names_in_done_fault_the_peer(tmp_path):
+    cfg = toy_config()
+    task = cfg.entry.build(cfg.task_config, cfg.run)
+    coord = Coordinator(task, cfg.run, tmp_path, run_id="r", config_text=cfg.yaml_text(), bind="tcp://127.0.0.1:*")
+    try:
+        with pytest.raises(PeerFault, match=r"peer 1 at step 5: reported losses named \['peer', 'step'\]"):
+            coord._check_losses(1, 5, {"loss": 1.0, "step": 3.0, "peer": 0.0})
+        coord._check_losses(0, 5, {"loss": float("nan")})
+        assert coord.nonfinite == {0: ["loss"]}
+    finally:
+        coord.close()
+
+
+def test_error_text_is_cleaned_before_printing():
+    text = "boom\x1b[2J\x1b]0;owned\x07\rfake line\u202e"
+    clean = protocol.printable(text)
+    assert not any(ord(c) < 32 or 0x7f <= ord(c) <= 0x9f or c == "\u202e" for c in clean)
+    assert clean.startswith("boom\\x1b[2J")
+
+
+def test_sockets_carry_the_limits(tmp_path):
+    cfg = toy_config()
+    task = cfg.entry.build(cfg.task_config, cfg.run)
+    coord = Coordinator(task, cfg.run, tmp_path, run_id="r", config_text=cfg.yaml_text(), bind="tcp://127.0.0.1:*",
+                        telemetry_bind="tcp://127.0.0.1:*")
+    try:
+        assert coord.sock.getsockopt(zmq.MAXMSGSIZE) == max_frame_bytes(task, cfg.run) == 64 * 1024
+        assert coord.sock.getsockopt(zmq.HEARTBEAT_IVL) == 0  # see coteach/runtime/sockets.py
+        assert coord.sock.getsockopt(zmq.SNDTIMEO) == int(cfg.run.runtime.heartbeat_timeout_s * 1000)
+        assert coord.pub.getsockopt(zmq.MAXMSGSIZE) == 256
+    finally:
+        coord.close()
+    from launcher.telemetry import TelemetryPublisher
+
+    pub = TelemetryPublisher("tcp://127.0.0.1:*")
+    try:
+        assert pub.sock.getsockopt(zmq.MAXMSGSIZE) == 256
+    finally:
+        pub.close()
+
+
+# --------------------------------------------------------------------------------------------------
+# Safe defaults
+
+
+@pytest.mark.parametrize("endpoint, local", [("tcp://127.0.0.1:5555", True), ("tcp://localhost:1", True),
+                                             ("tcp://[::1]:5", True), ("ipc:///tmp/x", True),
+                                             ("tcp://0.0.0.0:5555", False), ("tcp://*:5555", False),
+                                             ("tcp://10.0.0.1:5555", False), ("tcp://eth0:5555", False)])
+def test_is_loopback(endpoint, local):
+    assert is_loopback(endpoint) is local
+
+
+def test_a_non_loopback_bind_without_curve_is_refused_unless_insecure(tmp_path):
+    done = subprocess.run([*COTEACH, "coordinator", "--config", TOY, "--bind", "tcp://0.0.0.0:5599",
+                           "--run-dir", str(tmp_path / "run")], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert done.returncode == 2, done.stderr
+    assert "CURVE is off" in done.stderr and "coteach keys generate" in done.stderr and "--insecure" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "run").exists()
+
+
+# --------------------------------------------------------------------------------------------------
+# Joining and durability
+
+
+def test_an_early_remote_peer_waits_out_a_slow_join(tmp_path):
+    """Peer 0 joins, then peer 1 comes only after peer 0's idle limit (2 x max(heartbeat timeout, step
+    deadline floor) = 4 s): the coordinator's PINGs during the join keep peer 0 waiting."""
+    cfg = toy_config(join_timeout_s=60.0)
+    run_dir = tmp_path / "run"
+    info = create_run_dir(run_dir, cfg.yaml_text(), cfg.task, cfg.config_hash())
+    task = cfg.entry.build(cfg.task_config, cfg.run)
+    rec = Recorder()
+    port = __import__("coteach.runtime.sockets", fromlist=["free_tcp_port"]).free_tcp_port()
+    endpoint = f"tcp://127.0.0.1:{port}"
+    out: dict = {}
+
+    def coordinate():
+        try:
+            out["result"] = launch_distributed(cfg, task, run_dir, info, steps=10, resume=False, observer=rec,
+                                               local_peers=False, bind=endpoint)
+        except BaseException as exc:  # noqa: BLE001 - reported by the test
+            out["error"] = exc
+
+    thread = threading.Thread(target=coordinate, daemon=True)
+    thread.start()
+    procs = Procs(tmp_path / "logs")
+    worker = lambda r: [*COTEACH, "worker", "--connect", endpoint, "--task", "toy", "--rank", str(r),  # noqa: E731
+                        "--run-dir", str(tmp_path / f"host{r}"), "--join-timeout", "60",
+                        "--heartbeat-ivl", "0.2", "--heartbeat-timeout", "1.5"]
+    try:
+        procs.start("worker0", worker(0))
+        deadline = time.monotonic() + 90
+        while not any("peer 0 joined" in e for _, e in rec.events):
+            assert time.monotonic() < deadline, rec.events
+            time.sleep(0.1)
+        time.sleep(6.0)  # the slow join: longer than peer 0 would wait for a silent coordinator
+        assert procs.procs["worker0"].poll() is None, procs.log("worker0")
+        procs.start("worker1", worker(1))
+        thread.join(timeout=120)
+        assert not thread.is_alive()
+        assert "error" not in out, out.get("error")
+        assert out["result"].steps_done == 10
+        for r in range(2):
+            assert procs.wait(f"worker{r}", timeout=30) == 0, procs.log(f"worker{r}")
+    finally:
+        procs.kill_all()
+
+
+def test_read_metrics_tolerates_only_a_torn_last_line(tmp_path):
+    path = tmp_path / "metrics.jsonl"
+    path.write_text('{"step": 0, "peer": 0}\n{"step": 0, "peer": 1}\n{"step": 1, "pe')
+    assert read_metrics(path) == [{"step": 0, "peer": 0}, {"step": 0, "peer": 1}]
+    path.write_text('{"step": 0, "peer": 0}\n{"step": 0, "pe\n{"step": 1, "peer": 0}\n')
+    with pytest.raises(MetricsError, match="line 2 is not valid JSON"):
+        read_metrics(path)
+
+
+def test_a_torn_metrics_line_is_resumed(tmp_path):
+    cfg = toy_config().replace_run(kind="local")
+    task = cfg.entry.build(cfg.task_config, cfg.run)
+    LocalRuntime(task, cfg.run, tmp_path / "straight", run_id="s", config_hash="h").train(steps=20)
+    LocalRuntime(task, cfg.run, tmp_path / "split", run_id="s", config_hash="h").train(steps=10)
+    metrics = tmp_path / "split" / "metrics.jsonl"
+    with open(metrics, "a") as fh:  # a crash in the middle of writing step 10's first record
+        fh.write(json.dumps({"step": 10, "epoch": 2, "peer": 0, "loss": 0.5})[:17])
+    LocalRuntime(task, cfg.run, tmp_path / "split", run_id="s", config_hash="h").train(steps=10, resume=True)
+    assert losses(read_metrics(metrics)) == losses(read_metrics(tmp_path / "straight" / "metrics.jsonl"))
+
+
+def test_resuming_a_finished_run_never_rewrites_its_committed_files(tmp_path):
+    cfg = toy_config(epochs=2)
+    run_distributed(cfg, tmp_path / "run")
+    folder = step_dir(tmp_path / "run", 10)
+    before = {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in folder.iterdir()}
+    result = run_distributed(cfg, tmp_path / "run", resume=True)
+    assert result.steps_done == 10 and result.checkpoint == folder / "manifest.json"
+    assert {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in folder.iterdir()} == before
+
+
+def test_manifests_are_validated_on_load(tmp_path):
+    sha = "0" * 64
+    good = Manifest("r", 5, "toy", "h", "pair", [PeerFile(0, "peer0.pt", sha), PeerFile(1, "peer1.pt", sha)])
+    latest = tmp_path / "checkpoints" / "latest.json"
+    latest.parent.mkdir(parents=True)
+    for bad, what in ((dict(peers=[PeerFile(1, "peer1.pt", sha)]), "ranks"),
+                      (dict(peers=[PeerFile(0, "peer0.pt", sha), PeerFile(0, "peer1.pt", sha)]), "ranks"),
+                      (dict(peers=[PeerFile(0, "../../etc/passwd", sha), PeerFile(1, "peer1.pt", sha)]), "unsafe"),
+                      (dict(peers=[PeerFile(0, "/abs.pt", sha), PeerFile(1, "peer1.pt", sha)]), "unsafe"),
+                      (dict(peers=[PeerFile(0, "peer0.pt", "x"), PeerFile(1, "peer1.pt", sha)]), "sha256"),
+                      (dict(step=-1), "negative")):
+        latest.write_text(Manifest(**{**good.__dict__, **bad}).to_json())
+        with pytest.raises(CheckpointError, match=what):
+            read_latest(tmp_path)
+    latest.write_text(good.to_json().replace('"step": 5', '"step": "5"'))
+    with pytest.raises(CheckpointError, match="malformed"):
+        read_latest(tmp_path)
+    latest.write_text(good.to_json())
+    assert read_latest(tmp_path) == good
+    with pytest.raises(CheckpointError, match="0..2"):
+        good.validate("here", peers=3)
