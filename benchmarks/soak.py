@@ -1,0 +1,158 @@
+"""Soak: a stranger floods the coordinator's TCP port during a toy run (issue 13).
+
+A clean toy run over TCP loopback, then the same run while another process connects again and again
+as a DEALER that never reads (RCVHWM 1, a small RCVBUF) and sends as fast as its queue allows:
+HELLOs of another protocol version, HELLOs for another task, MAPS whose dims numpy cannot multiply,
+oversized headers, random bytes and frames. Prints both step rates (steps between the first and the
+last step of each run), their ratio (target >= 0.8), whether the attacked run's trace (metrics
+without timings) equals the clean one and what the coordinator counted; the last line is a JSON
+object. Exit 0 when both runs finished with equal traces, else 1.
+
+    python benchmarks/soak.py                 # 30 s of attack
+    python benchmarks/soak.py --seconds 3     # the short version the test suite runs
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def attack(endpoint: str, seconds: float) -> None:
+    """The stranger (run in its own process, so that it does not share the coordinator's GIL)."""
+    import msgpack
+    import numpy as np
+    import zmq
+
+    rng = np.random.default_rng(0)
+    garbage = [
+        [msgpack.packb({"type": "HELLO", "protocol": 2})],
+        [msgpack.packb({"type": "HELLO", "protocol": 1, "package": "0", "task": "other", "config_hash": None,
+                        "rank": 0, "pid": 1, "host": "stranger", "device": "cpu"})],
+        [msgpack.packb({"type": "MAPS", "incarnation": 0, "step": 0,
+                        "arrays": [["suspicion", "float16", [0, 2**64 - 1]]]}), b""],
+        [bytes(5000)],
+        [rng.bytes(64)],
+        [rng.bytes(16), rng.bytes(16), rng.bytes(16)],
+        [b""] * 200,
+    ]
+    ctx = zmq.Context()
+    end = time.monotonic() + seconds
+    sent = 0
+    while time.monotonic() < end:
+        sock = ctx.socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.RCVHWM, 1)
+        sock.setsockopt(zmq.RCVBUF, 1024)
+        sock.connect(endpoint)
+        until = min(end, time.monotonic() + 2.0)  # then disconnect with replies unread, and again
+        i = 0
+        while time.monotonic() < until:
+            try:
+                sock.send_multipart(garbage[i % len(garbage)], flags=zmq.NOBLOCK)
+                sent += 1
+                i += 1
+            except zmq.Again:
+                time.sleep(0.001)
+        sock.close(0)
+        print(json.dumps({"sent": sent}), flush=True)  # killed at the run's end: the last line counts
+    ctx.term()
+
+
+def _config(steps_sleep: float):
+    from coteach.config import load_config
+
+    return load_config(str(ROOT / "configs" / "toy.yaml"), [
+        "runtime.transport=tcp", f"toy.step_sleep_s={steps_sleep}", "schedule.epochs=1000",
+        "runtime.checkpoint_every=0", "runtime.join_timeout_s=120"])
+
+
+class _Watch:
+    """Step times, and the attacker started once the coordinator announces its address."""
+
+    def __init__(self, seconds: float | None):
+        from coteach.runtime.local import RunObserver
+
+        class Obs(RunObserver):
+            def on_step(obs, plan, records):
+                self.times.append(time.perf_counter())
+
+            def on_event(obs, text):
+                m = re.match(r"coordinator at (tcp://\S+)", text)
+                if m and seconds is not None and self.attacker is None:
+                    self.attacker = subprocess.Popen(
+                        [sys.executable, __file__, "--attack", m.group(1), "--seconds", str(seconds)],
+                        stdout=subprocess.PIPE, text=True)
+
+        self.observer = Obs()
+        self.times: list[float] = []
+        self.attacker: subprocess.Popen | None = None
+
+    def rate(self) -> float:
+        if len(self.times) < 2:
+            return 0.0
+        return (len(self.times) - 1) / (self.times[-1] - self.times[0])
+
+
+def run(steps: int, run_dir: Path, sleep: float, attack_s: float | None):
+    from coteach.runtime.metrics import read_metrics
+    from coteach.runtime.run_dir import create_run_dir
+    from launcher.distributed import launch_distributed
+
+    cfg = _config(sleep)
+    info = create_run_dir(run_dir, cfg.yaml_text(), cfg.task, cfg.config_hash())
+    task = cfg.entry.build(cfg.task_config, cfg.run)
+    watch = _Watch(attack_s)
+    try:
+        result = launch_distributed(cfg, task, run_dir, info, steps=steps, resume=False, observer=watch.observer)
+    finally:
+        sent = None
+        if watch.attacker is not None:
+            watch.attacker.kill()
+            out, _ = watch.attacker.communicate(timeout=30)
+            sent = json.loads(out.strip().splitlines()[-1])["sent"] if out.strip() else None
+    recs = [{k: v for k, v in r.items() if not k.endswith("_s")} for r in read_metrics(run_dir / "metrics.jsonl")]
+    return watch.rate(), recs, result, sent
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--seconds", type=float, default=30.0, help="how long the attacked run lasts (about)")
+    p.add_argument("--sleep", type=float, default=0.01, help="simulated compute per toy step (s)")
+    p.add_argument("--attack", metavar="ENDPOINT", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.attack:
+        attack(args.attack, args.seconds)
+        return 0
+    with tempfile.TemporaryDirectory(prefix="coteach-soak-") as tmp:
+        calib, _, _, _ = run(30, Path(tmp) / "calibrate", args.sleep, None)
+        steps = max(30, int(calib * args.seconds))
+        clean_rate, clean, _, _ = run(steps, Path(tmp) / "clean", args.sleep, None)
+        hit_rate, hit, result, sent = run(steps, Path(tmp) / "attacked", args.sleep, args.seconds + 60)
+    ratio = hit_rate / clean_rate if clean_rate else 0.0
+    same = hit == clean and len(hit) == 2 * steps
+    load = os.getloadavg()[0]
+    print(f"{'run':<10} {'steps':>6} {'steps/s':>9}")
+    print(f"{'clean':<10} {steps:>6} {clean_rate:>9.1f}")
+    print(f"{'attacked':<10} {result.steps_done:>6} {hit_rate:>9.1f}")
+    print(f"ratio {ratio:.2f} (target >= 0.8: {'met' if ratio >= 0.8 else 'missed'}); trace equal: {same}; "
+          f"stranger messages sent {sent}; coordinator counted {dict(sorted(result.rejected.items()))}; "
+          f"load average {load:.2f}")
+    print(json.dumps({"steps": steps, "clean_steps_per_s": round(clean_rate, 2),
+                      "attacked_steps_per_s": round(hit_rate, 2), "ratio": round(ratio, 3),
+                      "trace_equal": same, "stranger_sent": sent, "rejected": result.rejected,
+                      "load_avg": round(load, 2)}))
+    return 0 if same else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
