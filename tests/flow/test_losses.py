@@ -74,11 +74,43 @@ def test_masked_photometric_ignores_masked_pixels():
     base = L.masked_photometric(dist, mask)
     changed = torch.where(mask > 0, dist, torch.full_like(dist, 100.0))
     assert torch.allclose(L.masked_photometric(changed, mask), base)
+    assert float(L.masked_photometric(torch.where(mask > 0, torch.full_like(dist, 100.0), dist), mask)) > 10
     expected = (L.charbonnier(dist) * mask).sum() / (mask.sum() + 1e-6)
     assert torch.allclose(base, expected)
     # multi-channel distances are averaged over channels
     d3 = dist.repeat(1, 3, 1, 1)
     assert torch.allclose(L.masked_photometric(d3, mask), base)
+
+
+def test_the_objective_masks_each_direction_with_its_own_map():
+    """Forward and backward visibility maps that differ (here: complementary): the forward distance counts
+    only where the forward map is 1, the backward distance only where the backward map is 1."""
+    from coteach.flow.objective import LossConfig, Objective
+
+    torch.manual_seed(1)
+    h, w = 8, 9
+    d12, d21 = torch.rand(1, 1, h, w), torch.rand(1, 1, h, w)
+    v12 = (torch.rand(1, 1, h, w) > 0.5).float()
+    v21 = 1.0 - v12
+    img, flow = torch.rand(1, 3, h, w), torch.zeros(1, 2, h, w)
+    objective = Objective(LossConfig(photometric="l1_ssim", level_weights=(1.0,)))
+
+    def photometric(fw, bw):  # the term with these distances in place of the images'
+        given = iter([fw, bw])
+        objective.photo.distance = lambda *args, **kw: next(given)  # forward first, then backward
+        return objective.photometric_and_smoothness(img, img, [flow], [flow], v12, v21)[0]
+
+    base = photometric(d12, d21)
+    charb = L.charbonnier
+    expected = 0.5 * ((charb(d12) * v12).sum() / (v12.sum() + 1e-6) + (charb(d21) * v21).sum() / (v21.sum() + 1e-6))
+    assert torch.allclose(base, expected)
+    big = torch.full_like(d12, 100.0)
+    # a huge distance where the direction's own map masks: excluded
+    assert torch.allclose(photometric(torch.where(v12 > 0, d12, big), d21), base)
+    assert torch.allclose(photometric(d12, torch.where(v21 > 0, d21, big)), base)
+    # the same distance where only the *other* direction's map masks: it counts (the maps are not swapped)
+    assert float(photometric(torch.where(v12 > 0, big, d12), d21)) > float(base) + 10  # v21 = 0 there
+    assert float(photometric(d12, torch.where(v21 > 0, big, d21))) > float(base) + 10  # v12 = 0 there
 
 
 def test_second_order_smoothness_zero_for_linear_flow_positive_for_a_kink():
