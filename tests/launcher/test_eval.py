@@ -86,21 +86,42 @@ def test_eval_help():
 
 
 def test_eval_recipe_scores_every_method_on_every_dataset(tmp_path):
+    from coteach.flow.dataset import validation_samples
+    from coteach.flow.trained import run_config
+    from tests.data.layouts import make_middlebury
+
     run = tmp_path / "run"
     p = coteach("launch", "--runtime", "local", "--config", "configs/demo.yaml", "--steps", "1",
                 "--run-dir", str(run), "--no-live", *SMALL)
     assert p.returncode == 0, p.stderr
+    mb_gt = make_middlebury(tmp_path / "mb")  # two sequences, Venus with unknown pixels
     recipe = tmp_path / "eval.yaml"
     out = tmp_path / "out.json"
-    recipe.write_text(f"datasets: [synthetic]\nmethods: [zero, farneback]\nsamples: 2\njson: {out}\n")
+    recipe.write_text(f"datasets: [synthetic, 'middlebury:{tmp_path / 'mb'}']\nmethods: [zero, farneback]\n"
+                      f"samples: 2\njson: {out}\n")
     p = coteach("eval", "--config", str(recipe), "--checkpoint", str(run))
     assert p.returncode == 0, p.stderr
     results = json.loads(out.read_text())["results"]
-    assert [r["method"].split()[0] for r in results] == ["checkpoint", "zero", "farneback"]
-    assert all(r["dataset"] == "synthetic" and len(r["samples"]) == 2 for r in results)
-    # the zero-flow row is the mean GT flow magnitude of the run's own held-out pairs
-    zero = results[1]
-    assert zero["aepe"] == pytest.approx(np.mean([s["aepe"] for s in zero["samples"]]), rel=1e-9)
+    rows = [(r["dataset"], r["method"].split()[0]) for r in results]
+    assert rows == [(d, m) for d in ("synthetic", "middlebury") for m in ("checkpoint", "zero", "farneback")]
+    names = {"synthetic": ["synthetic_000", "synthetic_001"], "middlebury": ["Hydrangea", "Venus"]}
+    for r in results:
+        assert sorted(s["name"] for s in r["samples"]) == names[r["dataset"]], r
+        assert all(np.isfinite(s["aepe"]) for s in r["samples"]) and np.isfinite(r["aepe"])
+    # zero flow's AEPE is the mean GT flow magnitude: of the run's own held-out pairs, and of the
+    # Middlebury GT without its unknown pixels; computed here from the ground truth itself
+    zero = {r["dataset"]: r for r in results if r["method"] == "zero"}
+    held_out = validation_samples(run_config(run).task_config.data, 2)
+    magnitude = {"synthetic_%03d" % i: float(np.linalg.norm(s.flow, axis=-1).mean()) for i, s in enumerate(held_out)}
+    for seq, gt in mb_gt.items():
+        known = (np.abs(gt) < 1e9).all(axis=-1)
+        magnitude[seq] = float(np.linalg.norm(gt, axis=-1)[known].mean())
+    for dataset in ("synthetic", "middlebury"):
+        for sample in zero[dataset]["samples"]:
+            assert sample["aepe"] == pytest.approx(magnitude[sample["name"]], rel=1e-5), (dataset, sample)
+        expected = np.mean([magnitude[n] for n in names[dataset]])
+        assert zero[dataset]["aepe"] == pytest.approx(expected, rel=1e-5)
+        assert zero[dataset]["aepe"] > 0.5  # a real motion, not an empty comparison
 
 
 @pytest.mark.parametrize("text, message", [
