@@ -145,6 +145,8 @@ class PeerProcess:
         self.routing_id = f"{pysocket.gethostname()[:40]}:{os.getpid()}:{nonce}".encode()
         self.sock = peer_socket(self.ctx, opts.connect, self.routing_id, opts.heartbeat_ivl_s,
                                 opts.heartbeat_timeout_s, opts.curve)
+        # IMMEDIATE: with the coordinator gone a send would block for ever; bounded, it raises zmq.Again
+        self.sock.setsockopt(zmq.SNDTIMEO, int(max(1.0, 2 * opts.heartbeat_timeout_s) * 1000))
         self.heartbeat: Heartbeat | None = None
         self.incarnation = 0
         self.bad = 0
@@ -356,6 +358,9 @@ def run_peer(opts: PeerOptions, build: TaskBuilder) -> int:
         return proc.serve()
     except CoordinatorLost as exc:
         return proc._fail(EXIT_COORDINATOR_LOST, str(exc))
+    except zmq.Again:  # a send timed out (SNDTIMEO): no connection to the coordinator any more
+        return proc._fail(EXIT_COORDINATOR_LOST, f"could not send to the coordinator for "
+                                                 f"{proc.sock.getsockopt(zmq.SNDTIMEO) / 1000:.1f} s (gone?)")
     except protocol.ProtocolError as exc:  # max_bad_messages invalid messages: say so, then exit 4
         try:
             protocol.send(proc.sock, protocol.error(proc.incarnation, -1, f"too many invalid messages ({exc})"))
