@@ -34,9 +34,10 @@ Each cell reports:
     whether any were) and for the launcher's own faults.
 ``bound_s``
     what the runtime promises for that fault: kill and raise are seen at once (1 s allowed: a poll tick
-    and scheduling); stop after ``heartbeat_timeout_s`` (1.5) + 2 heartbeat intervals (0.2); hang by
-    the step deadline, max(``step_deadline_floor_s`` 2.0, 5 x the median step) + 0.5, or, while
-    waiting for checkpoint ACKs, its 60 s + 0.5.
+    and scheduling); stop after ``heartbeat_timeout_s`` (5) + 2 heartbeat intervals (0.5); hang by
+    the step deadline, max(``step_deadline_floor_s`` 5, 5 x the median step) + 1, or, while waiting
+    for checkpoint ACKs, its 60 s + 1. (Timeouts this long because the cores may be shared: a peer
+    starved of CPU for 2 s must not look dead.)
 ``survived``
     the run ended with all 30 steps done (after ``--resume`` for the launcher's faults), status 0.
 ``trace_equal``
@@ -73,7 +74,7 @@ WHENS = ("before_ckpt", "ckpt_step", "ckpt_ack", "restore", "last_step")
 TRANSPORTS = ("ipc", "tcp")
 TOPOLOGIES = ("pair", "ring")
 
-HB_IVL, HB_TIMEOUT, FLOOR, FACTOR, ACK_DEADLINE = 0.2, 1.5, 2.0, 5.0, 60.0
+HB_IVL, HB_TIMEOUT, FLOOR, FACTOR, ACK_DEADLINE = 0.5, 5.0, 5.0, 5.0, 60.0
 TIMINGS = [f"runtime.heartbeat_ivl_s={HB_IVL}", f"runtime.heartbeat_timeout_s={HB_TIMEOUT}",
            f"runtime.step_deadline_floor_s={FLOOR}", f"runtime.step_deadline_factor={FACTOR}",
            "runtime.join_timeout_s=60"]
@@ -208,7 +209,7 @@ def bound(fault: str, when: str) -> float | None:
     if fault == "stop":
         return HB_TIMEOUT + 2 * HB_IVL
     if fault == "hang":
-        return (ACK_DEADLINE if when in ("ckpt_ack", "restore") else FLOOR) + 0.5
+        return (ACK_DEADLINE if when in ("ckpt_ack", "restore") else FLOOR) + 1.0
     return None
 
 
@@ -236,6 +237,7 @@ def run_peer_fault(cell: Cell, run_dir: Path) -> None:
     cell.survived = cell.rc[-1] == 0 and _done(launch, steps)
     text = launch.text()
     cell.restarts = len(re.findall(r"\[event\] restart \d+/", text))
+    cell.note = "; ".join(re.findall(r"\[event\] fault: (.*)", text))[:200]
     cell.bound_s = bound(cell.fault, cell.when)
     if cell.fault == "garbage":
         m = re.search(r"rejected messages: (\{.*\})", text)
@@ -252,7 +254,7 @@ def run_peer_fault(cell: Cell, run_dir: Path) -> None:
         after = [t for t, _ in faults if t >= t_act - 0.05]
         cell.detected_s = round(after[0] - t_act, 3) if after else None
     if not cell.survived:
-        cell.note = text.strip().splitlines()[-1][:160] if text.strip() else "no output"
+        cell.note += " | " + (text.strip().splitlines()[-1][:160] if text.strip() else "no output")
 
 
 def run_launcher_fault(cell: Cell, run_dir: Path) -> None:
@@ -323,16 +325,24 @@ def parse_cells(text: str, task: str = "toy") -> list[Cell]:
     return cells
 
 
+def matrix() -> list[Cell]:
+    """Every cell; ordered so that any prefix is representative: first each (fault, when) once, the
+    transport and topology rotating, then the other three placements of each."""
+    places = [(t, g) for g in TOPOLOGIES for t in TRANSPORTS]
+    pairs = [(f, w) for f in FAULTS for w in WHENS]
+    order = [(i, (k + i) % len(places)) for k in range(len(places)) for i in range(len(pairs))]
+    return [Cell(*pairs[i], *places[j]) for i, j in order]
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--cells", help="only these cells, FAULT/WHEN/TRANSPORT/TOPOLOGY, comma-separated")
     p.add_argument("--flow", action="store_true", help=f"also the flow cells {', '.join(FLOW_CELLS)}")
     p.add_argument("--work", help="keep the run folders here (default: a temporary folder, removed)")
     args = p.parse_args(argv)
-    cells = parse_cells(args.cells) if args.cells else [
-        Cell(f, w, t, g) for g in TOPOLOGIES for t in TRANSPORTS for f in FAULTS for w in WHENS]
-    if args.flow:
-        cells += parse_cells(",".join(FLOW_CELLS), task="flow")
+    cells = parse_cells(args.cells) if args.cells else matrix()
+    if args.flow:  # first: a prefix of the run is then representative too
+        cells = parse_cells(",".join(FLOW_CELLS), task="flow") + cells
     tmp = None
     if args.work:
         work = Path(args.work)

@@ -38,6 +38,10 @@ def worker(args: argparse.Namespace) -> int:
         from coteach.runtime.security import load_client_keys
 
         curve = load_client_keys(args.keys, args.rank)
+    # the tasks' modules (torch, OpenCV, ...) are imported before joining: imported after WELCOME they
+    # hold the interpreter for seconds under load, and the heartbeat thread with it
+    import coteach.config  # noqa: F401
+
     opts = PeerOptions(connect=args.connect, run_dir=Path(args.run_dir), task_name=args.task,
                        rank_hint=args.rank, curve=curve, join_timeout_s=args.join_timeout,
                        heartbeat_ivl_s=args.heartbeat_ivl, heartbeat_timeout_s=args.heartbeat_timeout)

@@ -79,10 +79,17 @@ def _ip(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=20)
 
 
+def _cannot(reason: str):
+    """Skip where namespaces cannot be made; in CI as root (CI=true) they must be: fail instead."""
+    if os.environ.get("CI", "").lower() == "true" and os.geteuid() == 0:
+        pytest.fail(f"CI runs as root, so this test must run: {reason}")
+    pytest.skip(f"ip netns not permitted here: {reason}")
+
+
 @pytest.fixture
 def namespaces():
     if shutil.which("ip") is None:
-        pytest.skip("ip netns not permitted here: the `ip` command (iproute2) is not installed")
+        _cannot("the `ip` command (iproute2) is not installed")
     tag = uuid.uuid4().hex[:6]
     head, hosts = f"coteach-{tag}-head", f"coteach-{tag}-hosts"
     made = []
@@ -90,7 +97,7 @@ def namespaces():
         for ns in (head, hosts):
             res = _ip("netns", "add", ns)
             if res.returncode != 0:
-                pytest.skip(f"ip netns not permitted here: {res.stderr.strip() or res.returncode}")
+                _cannot(str(res.stderr.strip() or res.returncode))
             made.append(ns)
         va, vb = f"ct{tag}a", f"ct{tag}b"
         for args in (("-n", head, "link", "add", va, "type", "veth", "peer", "name", vb, "netns", hosts),
@@ -100,7 +107,7 @@ def namespaces():
                      ("-n", head, "link", "set", "lo", "up"), ("-n", hosts, "link", "set", "lo", "up")):
             res = _ip(*args)
             if res.returncode != 0:
-                pytest.skip(f"ip netns not permitted here: `ip {' '.join(args)}`: {res.stderr.strip()}")
+                _cannot(f"`ip {' '.join(args)}`: {res.stderr.strip()}")
         yield head, hosts
     finally:
         for ns in made:

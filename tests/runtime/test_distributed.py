@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from coteach.config import config_from_mapping
+from coteach.config import config_from_mapping, load_config
 from coteach.runtime.coordinator import RunFailed
 from coteach.runtime.local import LocalRuntime, RunObserver
 from coteach.runtime.metrics import read_metrics
@@ -22,8 +22,10 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def toy_config(peers=2, topology="pair", epochs=6, epoch_size=5, sleep=0.0, **runtime):
+    # generous: on a loaded 2-core machine (a training beside the suite) a niced peer can get no CPU
+    # for seconds; 10 s without a heartbeat, or a step 10 s late, is a fault
     rt = dict(kind="distributed", peers=peers, topology=topology, heartbeat_ivl_s=0.2,
-              heartbeat_timeout_s=1.5, step_deadline_floor_s=2.0, step_deadline_factor=5.0,
+              heartbeat_timeout_s=10.0, step_deadline_floor_s=10.0, step_deadline_factor=5.0,
               join_timeout_s=60.0)
     rt.update(runtime)
     return config_from_mapping({
@@ -86,16 +88,24 @@ def losses(recs):
     return [(r["step"], r["peer"], r["loss"]) for r in recs]
 
 
-def assert_gone(pids):
-    """Every pid has ended (a zombie has ended too: it only waits for its new parent to reap it)."""
-    for pid in pids:
-        try:
-            with open(f"/proc/{pid}/status") as fh:
-                state = next(line for line in fh if line.startswith("State:"))
-        except FileNotFoundError:
-            continue
-        if "Z" not in state.split()[1]:
-            pytest.fail(f"peer process {pid} is still there ({state.strip()})")
+def _alive(pid):
+    """The State: line of a live process, or None (ended; a zombie has ended too: it only waits for its
+    new parent to reap it)."""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            state = next(line for line in fh if line.startswith("State:"))
+    except FileNotFoundError:
+        return None
+    return None if "Z" in state.split()[1] else state.strip()
+
+
+def assert_gone(pids, timeout=10.0):
+    """Every pid has ended, waiting up to ``timeout`` s (a killed process needs a moment to go)."""
+    deadline = time.monotonic() + timeout
+    while (left := {pid: st for pid in pids if (st := _alive(pid))}) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if left:
+        pytest.fail(f"peer processes still there after {timeout} s: {left}")
 
 
 @pytest.mark.parametrize("peers, topology", [(2, "pair"), (3, "ring"), (3, "mean")])
@@ -140,7 +150,10 @@ def test_resume_equals_straight_run(tmp_path):
         assert torch.equal(wa, wb)
 
 
-FAULT_BOUND_S = {"kill": 1.0, "stop": 1.5 + 1.0, "hang": 2.0 + 1.0}
+def fault_bound_s(kind, rt):
+    """What the runtime promises (an exit at once, a heartbeat timeout, the step deadline's floor), plus
+    2 s of slack for a loaded machine: generous, yet a detection that waited for the next bound would fail."""
+    return {"kill": 0.0, "stop": rt.heartbeat_timeout_s, "hang": rt.step_deadline_floor_s}[kind] + 2.0
 
 
 @pytest.mark.parametrize("kind", ["kill", "stop", "hang"])
@@ -154,7 +167,8 @@ def test_fault_is_detected_in_bound_and_restart_reproduces_the_trace(tmp_path, k
     faults = [(t, e) for t, e in rec.events if e.startswith("fault:")]
     assert len(faults) == 1 and "peer 1 at step 12" in faults[0][1], rec.events
     last_good = max(t for t, s in rec.steps if s == 11)
-    assert faults[0][0] - last_good < FAULT_BOUND_S[kind], f"{kind} detected after {faults[0][0] - last_good:.2f} s"
+    bound = fault_bound_s(kind, faulty.run.runtime)
+    assert faults[0][0] - last_good < bound, f"{kind} detected after {faults[0][0] - last_good:.2f} s (bound {bound} s)"
     a = read_metrics(tmp_path / "clean" / "metrics.jsonl")
     b = read_metrics(tmp_path / "faulty" / "metrics.jsonl")
     assert losses(a) == losses(b)
@@ -203,14 +217,13 @@ def test_launcher_killed_takes_its_peers_with_it(tmp_path):
         assert len(pids) == 2
         proc.kill()
         proc.wait(timeout=10)
-        time.sleep(1.0)
         assert_gone(pids)
     finally:
         if proc.poll() is None:
             proc.kill()
 
 
-def test_ctrl_c_checkpoints_stops_every_peer_and_resumes(tmp_path):
+def test_ctrl_c_checkpoints_stops_every_peer_and_resumes_as_an_uninterrupted_run(tmp_path):
     run_dir = tmp_path / "sigint"
     cmd = [sys.executable, "-m", "launcher.cli", "launch", "--config", str(ROOT / "configs" / "toy.yaml"),
            "--run-dir", str(run_dir), "--no-live", "--set", "toy.step_sleep_s=0.1"]
@@ -238,10 +251,12 @@ def test_ctrl_c_checkpoints_stops_every_peer_and_resumes(tmp_path):
 
     step = read_latest(run_dir).step
     assert step >= 3
-    time.sleep(0.5)
     assert_gone(pids)
     resumed = subprocess.run([sys.executable, "-m", "launcher.cli", "launch", "--resume", str(run_dir),
                               "--no-live", "--steps", "2"], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert resumed.returncode == 0, resumed.stderr
     recs = read_metrics(run_dir / "metrics.jsonl")
     assert [r["step"] for r in recs if r["peer"] == 0] == list(range(step + 2))
+    # ... and equals a run of as many steps that nobody interrupted (the local runtime: equal bit for bit)
+    cfg = load_config(str(ROOT / "configs" / "toy.yaml"), ["toy.step_sleep_s=0.1"])
+    assert losses(recs) == losses(run_local(cfg, tmp_path / "straight", steps=step + 2))
