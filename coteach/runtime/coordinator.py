@@ -320,16 +320,21 @@ class Coordinator:
 
     def _reject_stranger(self, rid: bytes, reason: str, retryable: bool) -> None:
         """REJECT to a sender that is not a member: at most one per routing id per interval."""
-        now = time.monotonic()
-        last = self._rejected_at.get(rid)
-        if last is not None and now - last < self._reject_ivl_s:
-            self.rejected["reject_limited"] += 1
+        if self._reject_limited(rid):
             return
-        self._rejected_at[rid] = now
+        self._rejected_at[rid] = time.monotonic()
         self._rejected_at.move_to_end(rid)
         while len(self._rejected_at) > REJECT_MEMORY:
             self._rejected_at.popitem(last=False)
         self._send_nowait(rid, protocol.reject(reason, retryable))
+
+    def _reject_limited(self, rid: bytes) -> bool:
+        """Whether ``rid`` was sent a REJECT less than an interval ago (then counted and dropped)."""
+        last = self._rejected_at.get(rid)
+        if last is not None and time.monotonic() - last < self._reject_ivl_s:
+            self.rejected["reject_limited"] += 1
+            return True
+        return False
 
     def _broadcast(self, frames: Sequence) -> None:
         for slot in list(self.slots.values()):
@@ -369,10 +374,11 @@ class Coordinator:
         is_hb = rid.endswith(b"/hb")
         slot = self.by_id.get(rid[:-3] if is_hb else rid)
         user_id = None
-        try:
-            user_id = parts[1].get("User-Id") if len(parts) > 1 else None
-        except (zmq.ZMQError, AttributeError):
-            user_id = None
+        if self.key_ranks is not None:  # CURVE: the authenticated key (without CURVE there is none)
+            try:
+                user_id = parts[1].get("User-Id") if len(parts) > 1 else None
+            except (zmq.ZMQError, AttributeError):
+                user_id = None
         if slot is not None and self.key_ranks is not None and user_id != slot.user_id:
             # CURVE: the routing id (data or <id>/hb) names a slot; only that slot's key may use it.
             # Count it against the peer that holds the sending key, if any, not the impersonated one.
@@ -382,6 +388,8 @@ class Coordinator:
         if slot is None:  # a stranger: read only as far as a HELLO needs, never an array table
             if is_hb:
                 self.rejected["unknown_sender"] += 1
+                return
+            if step >= 0 and self._reject_limited(rid):  # its answer is known and was just sent: drop unread
                 return
             try:
                 msg = protocol.decode_stranger(parts[1:])

@@ -35,7 +35,7 @@ from zmq.auth.thread import ThreadAuthenticator
 from zmq.utils import z85
 
 from coteach.runtime.config import ConfigError
-from coteach.runtime.sockets import CurveKeys
+from coteach.runtime.sockets import ZAP_DOMAIN, CurveKeys
 
 COORDINATOR = "coordinator"
 ALLOWED = "allowed"
@@ -246,7 +246,8 @@ def start_authenticator(ctx: zmq.Context, allowlist: AllowList | Mapping[int, by
         raise ConfigError("the allow-list is empty: no peer could join")
     auth = ThreadAuthenticator(ctx, log=logging.getLogger("coteach.zap"))
     gate = _Gate(allow, on_deny)
-    auth.configure_curve_callback("*", credentials_provider=gate)  # before start: no open window
+    for domain in (ZAP_DOMAIN, "*"):  # the coordinator's domain, and any other: before start, no open window
+        auth.configure_curve_callback(domain, credentials_provider=gate)
     auth.start()
     auth.gate = gate  # type: ignore[attr-defined]
     return auth
