@@ -52,6 +52,11 @@ class SyntheticConfig:
                                                   help="foreground scale change")
     background_motion: float = field_with(4.0, bounds=(0.0, None),
                                           help="background displacement, about this many px at most")
+    motion_distribution: Literal["uniform", "log"] = field_with(
+        "uniform", help="translations: uniform per axis (background +-background_motion/2, foreground "
+                        "+-max_translation), or log: magnitude log-uniform in [0.5, background_motion] "
+                        "(foreground [0.5, max_translation]) in a uniform direction, a long tail of large "
+                        "motions beside many small ones, as in driving footage")
     texture: Literal["noise", "images"] = "noise"
     texture_root: Optional[str] = field_with(None, help="texture: images - a folder of images to crop from")
     grey_fraction: float = field_with(0.0, bounds=(0.0, 1.0),
@@ -199,6 +204,14 @@ def _image_textures(rng: np.random.Generator, n: int, h: int, w: int, root: str)
     return out
 
 
+def _log_uniform_shift(rng: np.random.Generator, largest: float) -> np.ndarray:
+    """A 2-vector of magnitude log-uniform in ``[0.5, largest]`` px, in a uniformly drawn direction."""
+    lo = min(0.5, largest)
+    magnitude = math.exp(rng.uniform(math.log(max(lo, 1e-3)), math.log(max(largest, 1e-3))))
+    phi = rng.uniform(0.0, 2.0 * math.pi)
+    return magnitude * np.array([math.cos(phi), math.sin(phi)])
+
+
 def _make_layers(cfg: SyntheticConfig, rng: np.random.Generator) -> list[_Layer]:
     h, w = cfg.height, cfg.width
     layers = []
@@ -208,7 +221,11 @@ def _make_layers(cfg: SyntheticConfig, rng: np.random.Generator) -> list[_Layer]
     bm = cfg.background_motion
     angle = rng.uniform(-1, 1) * 0.25 * bm / half_diag
     scale = 1.0 + rng.uniform(-1, 1) * 0.25 * bm / half_diag
-    fwd, inv = _motion(centre, rng.uniform(-0.5, 0.5, 2) * bm, angle, scale)
+    if cfg.motion_distribution == "log":
+        background_shift = _log_uniform_shift(rng, bm)
+    else:
+        background_shift = rng.uniform(-0.5, 0.5, 2) * bm
+    fwd, inv = _motion(centre, background_shift, angle, scale)
     layers.append(_Layer("background", (), fwd, inv))
     side = min(h, w)
     for _ in range(cfg.layers):
@@ -228,7 +245,10 @@ def _make_layers(cfg: SyntheticConfig, rng: np.random.Generator) -> list[_Layer]
             area2 = np.sum(vx * np.roll(vy, -1) - np.roll(vx, -1) * vy)
             params = (vx, vy, 1.0 if area2 >= 0 else -1.0)
             kind = "polygon"
-        shift = rng.uniform(-1, 1, 2) * cfg.max_translation
+        if cfg.motion_distribution == "log":
+            shift = _log_uniform_shift(rng, cfg.max_translation)
+        else:
+            shift = rng.uniform(-1, 1, 2) * cfg.max_translation
         angle = math.radians(rng.uniform(-1, 1) * cfg.max_rotation_deg)
         scale = rng.uniform(cfg.scale_range[0], cfg.scale_range[1])
         fwd, inv = _motion(np.array([cx, cy]), shift, angle, scale)

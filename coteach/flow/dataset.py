@@ -138,6 +138,12 @@ class TrainingPairs:
     def __len__(self) -> int:
         return self.cfg.samples if self.frames is None else len(self.frames)
 
+    def synthetic_sample(self, index: int) -> SyntheticSample:
+        """Synthetic pair ``index`` with its GT (kind synthetic only)."""
+        if self.frames is not None:
+            raise ValueError(f"data.kind {self.cfg.kind!r} has no generator GT")
+        return make_sample(self.cfg.synthetic, index)
+
     def training_pair(self, index: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         if self.frames is None:
             s = make_sample(self.cfg.synthetic, index)

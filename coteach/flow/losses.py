@@ -235,22 +235,25 @@ def masked_photometric(distance: torch.Tensor, mask: torch.Tensor, eps: float = 
 
 
 def edge_weights(img: torch.Tensor, alpha: float = 50.0) -> tuple[torch.Tensor, torch.Tensor]:
-    """Edge-aware smoothness weights ``exp(-alpha * mean_c |dI/dd|)`` for d = x, y (no gradient).
+    """Edge-aware smoothness weights ``exp(-alpha * sum_c |dI_c/dd|)`` for d = x, y (no gradient).
 
+    The paper's eq. (6) sums the image gradient over the colour channels (ARFlow averages them).
     img ``[B, C, H, W]`` -> (wx ``[B, 1, H, W-1]``, wy ``[B, 1, H-1, W]``).
     """
     with torch.no_grad():
-        dx = (img[:, :, :, 1:] - img[:, :, :, :-1]).abs().mean(1, keepdim=True)
-        dy = (img[:, :, 1:, :] - img[:, :, :-1, :]).abs().mean(1, keepdim=True)
+        dx = (img[:, :, :, 1:] - img[:, :, :, :-1]).abs().sum(1, keepdim=True)
+        dy = (img[:, :, 1:, :] - img[:, :, :-1, :]).abs().sum(1, keepdim=True)
         return torch.exp(-alpha * dx), torch.exp(-alpha * dy)
 
 
 def smoothness_second_order(flow: torch.Tensor, img: torch.Tensor | None = None, alpha: float = 50.0,
                             weights: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
-    """Edge-aware second-order smoothness (ARFlow ``smooth_grad_2nd``) -> scalar.
+    """Edge-aware second-order smoothness, the paper's eq. (6) -> scalar.
 
-    ``mean(wx * |d2F/dx2|) / 2 + mean(wy * |d2F/dy2|) / 2`` with ``w = exp(-alpha * mean_c |dI/dd|)``
-    taken at the first-difference position after the centre (as ARFlow). flow ``[B, 2, H, W]``, img
+    ``mean_{p,c}(wx * |d2F_c/dx2|) + mean_{p,c}(wy * |d2F_c/dy2|)``: the x and y terms added, each
+    averaged over the pixels where its second difference exists and over the two flow components,
+    with ``w = exp(-alpha * sum_c |dI_c/dd|)`` (:func:`edge_weights`) taken at the first difference
+    after the centre pixel (as ARFlow's ``smooth_grad_2nd``). flow ``[B, 2, H, W]``, img
     ``[B, C, H, W]`` at the flow's resolution; or pass ``weights=edge_weights(img, alpha)`` computed
     once. Zero for any flow that is affine in x and y separately (constant or linear).
     """
@@ -263,7 +266,7 @@ def smoothness_second_order(flow: torch.Tensor, img: torch.Tensor | None = None,
     d2y = flow[:, :, 2:, :] - 2 * flow[:, :, 1:-1, :] + flow[:, :, :-2, :]   # [B, 2, H-2, W]
     loss_x = (wx[:, :, :, 1:] * d2x.abs()).mean()
     loss_y = (wy[:, :, 1:, :] * d2y.abs()).mean()
-    return 0.5 * loss_x + 0.5 * loss_y
+    return loss_x + loss_y
 
 
 def self_supervision_loss(flow_student: torch.Tensor, flow_target: torch.Tensor, mask: torch.Tensor,

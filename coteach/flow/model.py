@@ -26,8 +26,10 @@ Decisions where DESIGN/the paper leave a choice:
   per level (``fmm["3"]`` is level 3's), since they are small (~24 k and ~20 k parameters) and what
   they correct differs with scale;
 - the CMM filters the activated cost volume (after LeakyReLU), i.e. exactly what the decoder sees;
-- the FMM's self-correlation goes through the same LeakyReLU as the cost volume; its hidden convs
-  are 2 x (3x3, 32 channels, LeakyReLU), then the zero-initialised 3x3 head to D.
+- the FMM's self-correlation is the decoder's correlation layer on the decoder's features: the same
+  op on the same (normalised, when ``normalize_features``) x1 features, through the same LeakyReLU
+  as the cost volume; its hidden convs are 2 x (3x3, 32 channels, LeakyReLU), then the
+  zero-initialised 3x3 head to D.
 
 Memory layout: the network runs channels-last internally (oneDNN convolutions ~1.3x faster on one
 core, the CMM gather and ``grid_sample`` too); the returned flows are plain NCHW-contiguous tensors.
@@ -405,7 +407,8 @@ class AMFlow(nn.Module):
                 flow = upsample_flow(flow, (x1.shape[2], x1.shape[3]))
                 if self.fmm is not None:
                     assert images1 is not None and images2 is not None
-                    flow = self.fmm[str(level)](flow, x1, images1[level - 1], images2[level - 1])
+                    # self-correlation of the features the cost volume correlates (c1, normalised)
+                    flow = self.fmm[str(level)](flow, c1, images1[level - 1], images2[level - 1])
                 # Small, but it decides the layout of the concatenation fed to the decoder.
                 flow = channels_last(flow)
                 x2_warped = warp(c2, flow)

@@ -14,7 +14,7 @@ terms with ``level_weights``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, Sequence
+from typing import Literal, Optional, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -28,18 +28,45 @@ from coteach.runtime.config import ConfigError, field_with
 @dataclass(frozen=True)
 class LossConfig:
     photometric: Literal["census", "l1_ssim"] = "census"
+    coarse_photometric: Optional[Literal["census", "l1_ssim"]] = field_with(
+        "l1_ssim", help="distance at the coarser levels (null: as photometric); L1+SSIM's gradient points "
+                        "towards the true motion where census's barely does (docs/decisions.md)")
     scale: float = field_with(0.5, bounds=(0.05, 1.0), help="resolution of the loss terms")
     level_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 0.0)
     smooth_weight: float = field_with(2.0, bounds=(0.0, None), help="lambda1")
     edge_alpha: float = field_with(50.0, bounds=(0.0, None))
     occlusion: Literal["range", "fb"] = "range"
     ss_mask: Literal["ddflow", "arflow"] = "ddflow"
+    supervised_weight: float = field_with(
+        0.0, bounds=(0.0, None),
+        help="weight of a multi-scale EPE against the synthetic generator's own GT flow (a warm-start "
+             "stage on our rendered data, no human labels); 0 = unsupervised, the paper's objective")
+    census_patch: int = field_with(7, bounds=(3, 15), help="census window at the finest loss level (odd)")
+    fit_coarse_census: bool = field_with(
+        True, help="coarse levels use the largest odd census window (<= census_patch) that leaves half "
+                   "of each side valid; off, a 7x7 census leaves 1/32 and 1/64 levels without a pixel")
 
     def validate(self) -> None:
         if not self.level_weights or self.level_weights[0] <= 0:
             raise ConfigError(f"level_weights: the first (finest) weight must be > 0, got {list(self.level_weights)}")
         if any(w < 0 for w in self.level_weights):
             raise ConfigError(f"level_weights: weights must be >= 0, got {list(self.level_weights)}")
+        if self.census_patch % 2 != 1:
+            raise ConfigError(f"census_patch: must be odd (3, 5, 7, ...), got {self.census_patch}")
+
+
+def fitted_census_patch(size: tuple[int, int], largest: int) -> int:
+    """The largest odd window ``<= largest`` whose border leaves at least half of each side valid.
+
+    A 7x7 census is undefined on a 3-pixel border, which is all of a 6x8 map (1/32 of 192x256) and
+    most of a 12x16 one: without fitting, the coarse levels, the only ones where motions of tens of
+    pixels are within the photometric gradient's reach, get no loss at all.
+    """
+    side = min(size)
+    patch = largest
+    while patch > 3 and patch - 1 > side // 2:
+        patch -= 2
+    return patch
 
 
 def resize_flow(flow: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -58,11 +85,23 @@ def resize_image(img: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return F.interpolate(img, size=size, mode="area")
 
 
+def supervised_epe(flows: Sequence[torch.Tensor], gt: torch.Tensor) -> torch.Tensor:
+    """Mean over levels of the mean end-point error against ``gt [B,2,H,W]`` (area-resized per level).
+
+    ``flows``: the network's outputs finest first, each in pixels of its own size (as
+    :meth:`AMFlow.forward` returns them); every level weighs the same, so coarse levels, whose errors
+    are in their own (smaller) pixels, get a gradient of the same order as the finest.
+    """
+    terms = [(f - resize_flow(gt, tuple(f.shape[-2:]))).norm(dim=1).mean() for f in flows]
+    return torch.stack(terms).mean()
+
+
 class PhotometricTerm:
     """B(I_target, warp(I_source, F)): census (target transform precomputed once) or L1+SSIM."""
 
-    def __init__(self, kind: str):
+    def __init__(self, kind: str, patch: int = 7):
         self.kind = kind
+        self.patch = patch
 
     def distance(self, target: torch.Tensor, source: torch.Tensor, flow: torch.Tensor,
                  target_code: torch.Tensor | None = None) -> torch.Tensor:
@@ -73,17 +112,19 @@ class PhotometricTerm:
             return losses.census_distance(target_code, warped)  # fused; zero on the census border
         return losses.l1_ssim_distance(target, warped)
 
-    def valid(self, size: tuple[int, int], like: torch.Tensor) -> torch.Tensor | float:
+    def valid(self, size: tuple[int, int], like: torch.Tensor, patch: int | None = None
+              ) -> torch.Tensor | float:
         """Pixels the distance is defined on (census: not on its border), ``[1,1,h,w]`` or 1."""
         if self.kind != "census":
             return 1.0
-        return losses.census_border_mask(*size, device=like.device, dtype=like.dtype)
+        return losses.census_border_mask(*size, patch or self.patch, device=like.device, dtype=like.dtype)
 
-    def target_code(self, img: torch.Tensor) -> torch.Tensor | None:
+    def target_code(self, img: torch.Tensor, patch: int | None = None) -> torch.Tensor | None:
+        """The census of the target image ``[B, patch^2, h, w]`` (no gradient), or None for L1+SSIM."""
         if self.kind != "census":
             return None
         with torch.no_grad():
-            return losses.census_transform(img)
+            return losses.census_transform(img, patch or self.patch)
 
 
 class Objective:
@@ -91,7 +132,8 @@ class Objective:
 
     def __init__(self, cfg: LossConfig):
         self.cfg = cfg
-        self.photo = PhotometricTerm(cfg.photometric)
+        self.photo = PhotometricTerm(cfg.photometric, cfg.census_patch)
+        self.coarse_photo = PhotometricTerm(cfg.coarse_photometric or cfg.photometric, cfg.census_patch)
 
     def loss_size(self, height: int, width: int) -> tuple[int, int]:
         return max(1, round(height * self.cfg.scale)), max(1, round(width * self.cfg.scale))
@@ -123,10 +165,17 @@ class Objective:
                 continue
             i1, i2 = resize_image(img1, size), resize_image(img2, size)
             f12, f21 = resize_flow(flows_12[level], size), resize_flow(flows_21[level], size)
-            border = self.photo.valid(size, img1)
+            photo = self.photo if level == 0 else self.coarse_photo
+            patch = self.cfg.census_patch
+            if level > 0 and self.cfg.fit_coarse_census:
+                patch = fitted_census_patch(size, patch)
+            border = photo.valid(size, img1, patch)
             v12, v21 = resize_image(visible_12, size) * border, resize_image(visible_21, size) * border
-            d12 = self.photo.distance(i1, i2, f12, self.photo.target_code(i1))
-            d21 = self.photo.distance(i2, i1, f21, self.photo.target_code(i2))
+            d12 = photo.distance(i1, i2, f12, photo.target_code(i1, patch))
+            d21 = photo.distance(i2, i1, f21, photo.target_code(i2, patch))
+            if photo.kind == "census" and patch != self.cfg.census_patch:  # the finest level's units
+                taps = (self.cfg.census_patch / patch) ** 2
+                d12, d21 = d12 * taps, d21 * taps
             term = 0.5 * (losses.masked_photometric(d12, v12) + losses.masked_photometric(d21, v21))
             total = total + weight * term
             if level == 0:

@@ -18,7 +18,7 @@ import torch
 from coteach.flow import augment, losses
 from coteach.flow.augment import AugmentConfig
 from coteach.flow.model import AMFlow, ModelConfig
-from coteach.flow.objective import LossConfig, Objective, resize_flow, resize_image
+from coteach.flow.objective import LossConfig, Objective, resize_flow, resize_image, supervised_epe
 from coteach.runtime.config import field_with
 from coteach.runtime.schedule import StepPlan
 from coteach.runtime.task import Arrays
@@ -60,6 +60,11 @@ def images_to_tensor(batch: np.ndarray, device: torch.device) -> torch.Tensor:
     """uint8 ``[B,H,W,3]`` -> float ``[B,3,H,W]`` in [0,1]."""
     t = torch.from_numpy(np.array(batch, dtype=np.uint8, copy=True)).to(device)
     return t.permute(0, 3, 1, 2).float().div_(255.0)
+
+
+def flow_to_tensor(flow: np.ndarray, device: torch.device) -> torch.Tensor:
+    """float16 ``[B,H,W,2]`` from the wire -> float32 ``[B,2,H,W]``."""
+    return torch.from_numpy(np.array(flow, dtype=np.float32, copy=True)).permute(0, 3, 1, 2).contiguous().to(device)
 
 
 def threshold(occ: torch.Tensor, r: float) -> torch.Tensor:
@@ -124,6 +129,9 @@ class FlowPeer:
         maps = {"occ_fw": to_wire(o12t), "occ_bw": to_wire(o21t)}
         pending: dict[str, Any] = dict(img1=img1, img2=img2, flows_12=flows_12, flows_21=flows_21,
                                        own_fw=o12, own_fw_t=maps["occ_fw"], size=size)
+        if "flow_fw" in batch:  # a supervised warm-start stage (loss.supervised_weight > 0)
+            pending.update(gt_fw=flow_to_tensor(batch["flow_fw"], self.device),
+                           gt_bw=flow_to_tensor(batch["flow_bw"], self.device))
         if plan.lambda2 > 0:
             pending.update(self._student_pass(img1, img2, flows_12[0], o12t, theta, size, maps))
         self._pending = pending
@@ -158,6 +166,11 @@ class FlowPeer:
             p["img1"], p["img2"], p["flows_12"], p["flows_21"], 1.0 - teacher_fw, 1.0 - teacher_bw)
         loss = loss_ph + self.loss_cfg.smooth_weight * loss_sm
         loss_ss = torch.zeros(())
+        extra: dict[str, float] = {}
+        if "gt_fw" in p:
+            loss_sup = 0.5 * (supervised_epe(p["flows_12"], p["gt_fw"]) + supervised_epe(p["flows_21"], p["gt_bw"]))
+            loss = loss + self.loss_cfg.supervised_weight * loss_sup
+            extra["loss_sup"] = float(loss_sup.detach())
         if plan.lambda2 > 0:
             if self.loss_cfg.ss_mask == "ddflow":
                 ss_mask = from_wire(teacher_maps["occ_ss"], self.device)
@@ -182,6 +195,7 @@ class FlowPeer:
             "filtered": float((own > plan.R).float().mean()) if plan.R < 1.0 else 0.0,
             "disagreement": float(np.abs(p["own_fw_t"].astype(np.float32)
                                          - np.asarray(teacher_maps["occ_fw"], np.float32)).mean()),
+            **extra,
         }
 
     # -- checkpoints -------------------------------------------------------------------------

@@ -31,6 +31,10 @@ class FlowConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
 
     def check_with_run(self, run: RunConfig) -> None:
+        if self.loss.supervised_weight > 0 and self.data.kind != "synthetic":
+            raise ConfigError(f"loss.supervised_weight: {self.loss.supervised_weight} needs GT flow, which "
+                              f"only data.kind synthetic has (got {self.data.kind!r}); set it to 0 to train "
+                              f"unsupervised on these frames")
         multiple = 2 ** len(self.model.channels)
         h, w = self.data.size
         if h % multiple or w % multiple:
@@ -55,12 +59,26 @@ class FlowTask:
         return len(self.pairs)
 
     def make_batch(self, indices: list[int], rng: np.random.Generator) -> Arrays:
-        samples = [self.pairs.training_pair(i, rng) for i in indices]
-        return {"img1": np.stack([s[0] for s in samples]), "img2": np.stack([s[1] for s in samples])}
+        if self.supervised:  # the generator's own GT flow travels with the images (float16)
+            samples = [self.pairs.synthetic_sample(i) for i in indices]
+            return {"img1": np.stack([s.img1 for s in samples]), "img2": np.stack([s.img2 for s in samples]),
+                    "flow_fw": np.stack([s.flow for s in samples]).astype(np.float16),
+                    "flow_bw": np.stack([s.flow_backward for s in samples]).astype(np.float16)}
+        pairs = [self.pairs.training_pair(i, rng) for i in indices]
+        return {"img1": np.stack([s[0] for s in pairs]), "img2": np.stack([s[1] for s in pairs])}
 
     def batch_spec(self, batch_size: int) -> dict[str, ArraySpec]:
         shape = (batch_size, *self.cfg.data.size, 3)
-        return {"img1": ArraySpec("uint8", shape), "img2": ArraySpec("uint8", shape)}
+        spec = {"img1": ArraySpec("uint8", shape), "img2": ArraySpec("uint8", shape)}
+        if self.supervised:
+            flow = ArraySpec("float16", (batch_size, *self.cfg.data.size, 2))
+            spec.update(flow_fw=flow, flow_bw=flow)
+        return spec
+
+    @property
+    def supervised(self) -> bool:
+        """Whether batches carry the synthetic GT flow (``loss.supervised_weight > 0``)."""
+        return self.cfg.loss.supervised_weight > 0
 
     def draw_theta(self, rng: np.random.Generator, batch_size: int) -> Arrays:
         return augment.draw_theta(rng, batch_size, *self.cfg.data.size, self.cfg.augment)
@@ -71,7 +89,7 @@ class FlowTask:
     def exchange_spec(self, batch_size: int, plan: StepPlan) -> dict[str, ArraySpec]:
         h, w = self.cfg.data.size
         h, w = max(1, round(h * self.cfg.loss.scale)), max(1, round(w * self.cfg.loss.scale))
-        spec = ArraySpec("float16", (batch_size, 1, h, w))
+        spec = ArraySpec("float16", (batch_size, 1, h, w), bounds=(0.0, 1.0))  # occlusions: checked on relay
         names = ["occ_fw", "occ_bw"]
         if plan.lambda2 > 0 and self.cfg.loss.ss_mask == "ddflow":
             names.append("occ_ss")

@@ -1,4 +1,7 @@
 """Loss terms: census/ternary, SSIM, masked photometric, second-order smoothness, self-supervision."""
+import math
+
+import pytest
 import torch
 
 from coteach.data.synthetic import SyntheticConfig, make_sample
@@ -135,6 +138,27 @@ def test_second_order_smoothness_zero_for_linear_flow_positive_for_a_kink():
     weights = L.edge_weights(edge)
     assert torch.allclose(L.smoothness_second_order(kink, weights=weights),
                           L.smoothness_second_order(kink, edge))
+
+
+def test_smoothness_is_eq6_on_a_hand_computed_case():
+    """3x3 flow: u = [0, 1, 0] along x in every row, v = [0, 3, 0] along y in every column.
+
+    x term: d2u/dx2 = -2 at the centre column of each of 3 rows, edge weight exp(-50 * sum_c |dI_c/dx|)
+    with an image step of 0.01 in one channel -> exp(-0.5); mean over 2 components x 3 rows -> exp(-0.5).
+    y term: d2v/dy2 = -6 at the centre row of each of 3 columns, no image edge -> weight 1; mean over
+    2 components x 3 columns -> 3. The paper's eq. (6) adds them: exp(-0.5) + 3.
+    """
+    flow = torch.zeros(1, 2, 3, 3)
+    flow[0, 0, :, 1] = 1.0
+    flow[0, 1, 1, :] = 3.0
+    img = torch.zeros(1, 3, 3, 3)
+    img[0, 0, :, 2] = 0.01
+    expected = math.exp(-0.5) + 3.0
+    assert float(L.smoothness_second_order(flow, img, alpha=50.0)) == pytest.approx(expected, rel=1e-6)
+    # the sum over colour channels: the same step in all three channels weighs exp(-1.5)
+    img[0, :, :, 2] = 0.01
+    assert float(L.smoothness_second_order(flow, img, alpha=50.0)) == pytest.approx(math.exp(-1.5) + 3.0,
+                                                                                   rel=1e-6)
 
 
 def test_self_supervision_loss_masks_and_stops_gradient():
