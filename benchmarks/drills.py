@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/drills.py                       # the whole matrix on the toy task
     .venv/bin/python benchmarks/drills.py --flow                # ... and two cells of a short flow run
+    .venv/bin/python benchmarks/drills.py --flow --cells ''     # only the two flow cells
     .venv/bin/python benchmarks/drills.py --cells kill/ckpt_step/ipc/pair,garbage/ckpt_ack/tcp/pair
 
 Every cell is one real ``coteach launch`` (a subprocess, ``--no-live``) of a 30-step toy run
@@ -41,19 +42,25 @@ Each cell reports:
 ``survived``
     the run ended with all 30 steps done (after ``--resume`` for the launcher's faults), status 0.
 ``trace_equal``
-    its ``metrics.jsonl`` without timings equals the fault-free run of the same topology.
+    its ``metrics.jsonl`` without timings equals the fault-free run of the same task and topology, run
+    with the same source: every run starts fresh processes that import the working tree, so the script
+    fingerprints the source (``coteach/`` and ``launcher/``, for the toy task without the flow task's,
+    and the task's config file) before and after each run. The fault-free run is made again whenever the fingerprint differs from the one it ran with,
+    and a cell during which the source changed reports null (not compared) instead of a difference.
 ``orphans``
     processes whose command line names the cell's run folder, once ``coteach launch`` exited (after
     the fault, and again after the resume), waited for up to 5 s.
 
 Prints a table and, as its last line, ``{"cells": [{"fault", "when", "transport", "topology",
 "detected_s", "bound_s", "survived", "trace_equal", "orphans", ...}, ...]}`` (a cell also carries
-``task``, ``detected``, ``restarts``, ``rc`` and ``wall_s``). The machine's load average is printed
-too: detection times grow with other load on the cores.
+``task``, ``detected``, ``restarts``, ``rc`` and ``wall_s``; the object carries ``source``, the
+fingerprints the cells ran with). The machine's load average is printed too: detection times grow with
+other load on the cores.
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import re
@@ -103,7 +110,7 @@ class Cell:
     detected_s: float | None = None
     bound_s: float | None = None
     survived: bool = False
-    trace_equal: bool = False
+    trace_equal: bool | None = False  # None: the source changed during the cell, nothing to compare
     orphans: int = 0
     restarts: int = 0
     rc: list[int] = field(default_factory=list)
@@ -191,6 +198,27 @@ def trace(run_dir: Path) -> list[dict] | None:
         return None
     recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     return [{k: v for k, v in r.items() if not k.endswith("_s")} for r in recs]
+
+
+#: Source that cannot change a task's trace (the toy task's runs import the flow task but never call it)
+NOT_RUN = {"toy": ("coteach/flow/", "coteach/data/")}
+
+
+def source_fingerprint(task: str, root: Path = ROOT) -> str:
+    """sha256 (16 hex digits) of what a run of ``task`` executes: every .py file under coteach/ and
+    launcher/ (path and bytes; for the toy task not the flow task's) and the task's config file."""
+    h = hashlib.sha256()
+    skip = NOT_RUN.get(task, ())
+    files = sorted(p for d in ("coteach", "launcher") for p in (root / d).rglob("*.py")
+                   if not p.relative_to(root).as_posix().startswith(skip))
+    for path in [*files, root / TASKS[task]["config"]]:
+        h.update(str(path.relative_to(root)).encode() + b"\0")
+        try:
+            h.update(path.read_bytes())
+        except OSError:  # removed meanwhile: its absence is part of the state
+            h.update(b"<missing>")
+        h.update(b"\0")
+    return h.hexdigest()[:16]
 
 
 def base_args(task: str, transport: str, topology: str, run_dir: Path) -> list[str]:
@@ -290,24 +318,36 @@ def run_launcher_fault(cell: Cell, run_dir: Path) -> None:
         cell.note = (resumed.text().strip().splitlines() or ["no output"])[-1][:160]
 
 
-def clean_trace(task: str, topology: str, work: Path) -> list[dict]:
-    run_dir = work / f"clean-{task}-{topology}"
-    launch = Launch(base_args(task, "ipc", topology, run_dir))
-    rc = launch.wait(timeout=600)
-    recs = trace(run_dir)
-    if rc != 0 or not recs:
-        raise SystemExit(f"drills: the fault-free {task} {topology} run failed ({rc}):\n{launch.text()[-2000:]}")
-    return recs
+def clean_trace(task: str, topology: str, work: Path, tries: int = 3) -> tuple[str, list[dict]]:
+    """The fault-free trace and the source fingerprint it ran with (made again if the source changed
+    while it ran)."""
+    for attempt in range(tries):
+        run_dir = work / (f"clean-{task}-{topology}" + (f"-{attempt}" if attempt else ""))
+        before = source_fingerprint(task)
+        launch = Launch(base_args(task, "ipc", topology, run_dir))
+        rc = launch.wait(timeout=600)
+        recs = trace(run_dir)
+        if rc != 0 or not recs:
+            raise SystemExit(f"drills: the fault-free {task} {topology} run failed ({rc}):\n{launch.text()[-2000:]}")
+        if source_fingerprint(task) == before:
+            return before, recs
+        print(f"# the source changed while the fault-free {task} {topology} run ran: running it again", flush=True)
+    raise SystemExit(f"drills: the source kept changing during {tries} fault-free {task} {topology} runs")
 
 
-def run_cell(cell: Cell, work: Path, clean: list[dict]) -> Cell:
+def run_cell(cell: Cell, work: Path, clean: list[dict], source: str) -> Cell:
+    """Run one cell and compare its trace with ``clean``, the fault-free trace of source ``source``."""
     run_dir = work / f"{cell.task}-{cell.fault}-{cell.when}-{cell.transport}-{cell.topology}"
     t0 = time.perf_counter()
     if cell.fault in PEER_FAULTS:
         run_peer_fault(cell, run_dir)
     else:
         run_launcher_fault(cell, run_dir)
-    cell.trace_equal = trace(run_dir) == clean
+    if source_fingerprint(cell.task) != source:  # another version of the code ran (part of) this cell
+        cell.trace_equal = None
+        cell.note = ("the source changed during the cell: trace not compared; " + cell.note)[:300]
+    else:
+        cell.trace_equal = trace(run_dir) == clean
     cell.wall_s = round(time.perf_counter() - t0, 1)
     return cell
 
@@ -336,11 +376,12 @@ def matrix() -> list[Cell]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--cells", help="only these cells, FAULT/WHEN/TRANSPORT/TOPOLOGY, comma-separated")
+    p.add_argument("--cells", help="only these cells, FAULT/WHEN/TRANSPORT/TOPOLOGY, comma-separated ('' and "
+                                    "--flow: only the flow cells)")
     p.add_argument("--flow", action="store_true", help=f"also the flow cells {', '.join(FLOW_CELLS)}")
     p.add_argument("--work", help="keep the run folders here (default: a temporary folder, removed)")
     args = p.parse_args(argv)
-    cells = parse_cells(args.cells) if args.cells else matrix()
+    cells = parse_cells(args.cells) if args.cells is not None else matrix()
     if args.flow:  # first: a prefix of the run is then representative too
         cells = parse_cells(",".join(FLOW_CELLS), task="flow") + cells
     tmp = None
@@ -352,8 +393,9 @@ def main(argv: list[str] | None = None) -> int:
         work = Path(tmp.name)
     load0 = os.getloadavg()
     t0 = time.perf_counter()
-    cleans: dict[tuple[str, str], list[dict]] = {}
+    cleans: dict[tuple[str, str], tuple[str, list[dict]]] = {}  # (task, topology) -> (source, trace)
     done = []
+    cell_sources: dict[str, set[str]] = {}
     header = (f"{'task':5} {'fault':11} {'when':11} {'transp':6} {'topo':5} {'detected':>8} {'in s':>7} "
               f"{'bound':>6} {'survived':>8} {'trace=':>6} {'orphans':>7} {'restarts':>8} {'wall s':>7}")
     print(f"# load average at start {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}; {len(cells)} cells", flush=True)
@@ -361,14 +403,19 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for cell in cells:
             key = (cell.task, cell.topology)
+            if key in cleans and cleans[key][0] != source_fingerprint(cell.task):
+                print(f"# the source changed: the fault-free {cell.task} {cell.topology} run again", flush=True)
+                del cleans[key]
             if key not in cleans:
                 cleans[key] = clean_trace(cell.task, cell.topology, work)
-            run_cell(cell, work, cleans[key])
+            source, clean = cleans[key]
+            cell_sources.setdefault(cell.task, set()).add(source)
+            run_cell(cell, work, clean, source)
             done.append(cell)
             fmt = lambda v: "-" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))  # noqa: E731
             print(f"{cell.task:5} {cell.fault:11} {cell.when:11} {cell.transport:6} {cell.topology:5} "
                   f"{fmt(cell.detected):>8} {fmt(cell.detected_s):>7} {fmt(cell.bound_s):>6} {str(cell.survived):>8} "
-                  f"{str(cell.trace_equal):>6} {cell.orphans:>7} {cell.restarts:>8} {cell.wall_s:>7.1f}"
+                  f"{fmt(cell.trace_equal):>6} {cell.orphans:>7} {cell.restarts:>8} {cell.wall_s:>7.1f}"
                   + (f"  # {cell.note}" if cell.note else ""), flush=True)
     finally:
         if tmp is not None:
@@ -384,7 +431,8 @@ def main(argv: list[str] | None = None) -> int:
     keys = ("fault", "when", "transport", "topology", "detected_s", "bound_s", "survived", "trace_equal", "orphans",
             "task", "detected", "restarts", "rc", "wall_s")
     print(json.dumps({"cells": [{k: asdict(c)[k] for k in keys} for c in done],
-                      "load_avg": [round(load0[0], 2), round(load1[0], 2)]}))
+                      "load_avg": [round(load0[0], 2), round(load1[0], 2)],
+                      "source": {t: sorted(v) for t, v in cell_sources.items()}}))
     return 0 if len(ok) == len(done) else 1
 
 

@@ -33,3 +33,53 @@ def test_two_cells_of_the_fault_matrix(tmp_path):
     assert coord["detected_s"] is None and coord["bound_s"] is None
     assert coord["rc"] == [-9, 0], coord
     assert any(line.startswith("toy   kill") for line in lines)  # the table came before the JSON
+
+
+def _drills():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import drills
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    return drills
+
+
+def test_the_source_fingerprint_follows_what_a_run_executes(tmp_path):
+    """The fault-free reference of the flow cells once ran with another version of coteach/flow than a
+    cell (a colleague's edit in between): the drills fingerprint the source and compare like with like."""
+    drills = _drills()
+    for rel in ("coteach/runtime/a.py", "coteach/flow/b.py", "launcher/c.py", "configs/toy.yaml",
+                "configs/demo.yaml", "coteach/flow/notes.txt"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(rel)
+    fp = {task: drills.source_fingerprint(task, tmp_path) for task in ("toy", "flow")}
+    assert fp == {task: drills.source_fingerprint(task, tmp_path) for task in ("toy", "flow")}
+    (tmp_path / "coteach/flow/notes.txt").write_text("not source")
+    assert fp == {task: drills.source_fingerprint(task, tmp_path) for task in ("toy", "flow")}
+    (tmp_path / "coteach/flow/b.py").write_text("changed")  # the flow task's code: not run by the toy task
+    assert drills.source_fingerprint("flow", tmp_path) != fp["flow"]
+    assert drills.source_fingerprint("toy", tmp_path) == fp["toy"]
+    fp = {task: drills.source_fingerprint(task, tmp_path) for task in ("toy", "flow")}
+    for rel in ("coteach/runtime/a.py", "launcher/c.py"):
+        (tmp_path / rel).write_text("changed")
+        now = {task: drills.source_fingerprint(task, tmp_path) for task in ("toy", "flow")}
+        assert now["toy"] != fp["toy"] and now["flow"] != fp["flow"], rel
+        fp = now
+    (tmp_path / "configs/demo.yaml").write_text("seed: 2")  # the flow cells' config file
+    assert drills.source_fingerprint("flow", tmp_path) != fp["flow"]
+    assert drills.source_fingerprint("toy", tmp_path) == fp["toy"]
+    (tmp_path / "coteach/runtime/a.py").rename(tmp_path / "coteach/runtime/z.py")  # a renamed module
+    assert drills.source_fingerprint("toy", tmp_path) != fp["toy"]
+
+
+def test_a_cell_during_which_the_source_changed_is_not_compared(tmp_path, monkeypatch):
+    drills = _drills()
+    clean = [{"step": 0, "peer": 0, "loss": 1.0}]
+    monkeypatch.setattr(drills, "run_peer_fault", lambda cell, run_dir: None)
+    monkeypatch.setattr(drills, "trace", lambda run_dir: clean)
+    monkeypatch.setattr(drills, "source_fingerprint", lambda task: "v1")
+    same = drills.run_cell(drills.Cell("kill", "ckpt_step", "ipc", "pair"), tmp_path, clean, "v1")
+    assert same.trace_equal is True
+    monkeypatch.setattr(drills, "source_fingerprint", lambda task: "v2")  # edited meanwhile
+    changed = drills.run_cell(drills.Cell("kill", "ckpt_step", "ipc", "pair"), tmp_path, clean, "v1")
+    assert changed.trace_equal is None and "source changed" in changed.note

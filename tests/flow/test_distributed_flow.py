@@ -89,3 +89,39 @@ def test_every_peer_receives_byte_identical_batches_and_theta(tmp_path):
     assert len(seen[0]) == 8
     assert seen[0] == seen[1] == seen[2]
     assert len(set(seen[0])) == 8  # and every step's inputs differ
+
+
+def test_a_stop_during_checkpoint_acks_over_tcp_restarts_and_replays_the_flow_trace(tmp_path):
+    """benchmarks/drills.py's flow cell ``stop/ckpt_ack/tcp/pair``, with a checkpoint before it: peer 1 is
+    SIGSTOPped on the CKPT of step 6 (peer 0 has written its file; step 6 is never committed). The
+    restart restores step 3 and the run ends with the fault-free trace, every loss bit for bit (the
+    drill once reported a difference: its fault-free reference had run with another version of
+    coteach/flow, see the drills' source fingerprint)."""
+    from coteach.runtime.checkpoint import read_latest, step_dir
+    from tests.runtime.test_distributed import Recorder, assert_gone
+
+    common = dict(schedule__epochs=4, schedule__epoch_size=3, runtime__checkpoint_every=3,
+                  runtime__heartbeat_timeout_s=8.0, runtime__join_timeout_s=60.0)
+    faulty = tiny_flow_config(kind="distributed", runtime__transport="tcp", runtime__max_restarts=1,
+                              runtime__faults=["stop:1:6@ckpt"], **common)
+    rec = Recorder()
+    result = run_distributed(faulty, tmp_path / "faulty", observer=rec)
+    assert result.steps_done == 12
+    events = [e for _, e in rec.events]
+    assert any(e.startswith("coordinator at tcp://127.0.0.1:") for e in events), events
+    faults = [e for e in events if e.startswith("fault:")]
+    assert len(faults) == 1 and faults[0].startswith("fault: peer 1 at step 6: no heartbeat for "), events
+    assert "restart 1/1: incarnation 1, continuing at step 3" in events, events
+    assert "peers restored from step 3" in events, events
+    assert read_latest(tmp_path / "faulty").step == 12
+    assert (step_dir(tmp_path / "faulty", 6) / "manifest.json").exists()  # committed again after the restart
+    assert len({p["pid"] for p in rec.peers}) == 4
+    assert_gone([p["pid"] for p in rec.peers])
+
+    got = read_metrics(tmp_path / "faulty" / "metrics.jsonl")
+    want = run_local(tiny_flow_config(**common), tmp_path / "clean")  # distributed == local, bit for bit
+    assert len(got) == len(want) == 24
+    assert any(r["lambda2"] > 0 for r in want) and any(r["R"] < 1 for r in want)
+    scalars = [k for k in want[0] if not k.endswith("_s")]
+    assert {"loss", "loss_ph", "loss_sm", "loss_ss", "disagreement"} <= set(scalars)
+    assert [{k: r.get(k) for k in scalars} for r in got] == [{k: r[k] for k in scalars} for r in want]
