@@ -2,7 +2,8 @@
 
 - coordinator: ROUTER with ROUTER_MANDATORY, LINGER 0, bounded HWM, MAXMSGSIZE from what the task's
   peers can send, a send timeout (a member whose queue stays full is a fault), TCP keepalives and
-  **no ZMTP heartbeats of its own** (see below), ROUTER_HANDOVER;
+  **no ZMTP heartbeats of its own** (see below); ROUTER_HANDOVER only without CURVE (see
+  :func:`coordinator_socket`);
 - peer: DEALER with IMMEDIATE, LINGER 0, ZMTP heartbeats (with a TTL, so the coordinator's side drops
   a silent peer's connection) and reconnect back-off;
 - telemetry: PUB sockets receive only subscriptions, so their MAXMSGSIZE is tiny (:func:`telemetry_pub`);
@@ -69,11 +70,17 @@ def coordinator_socket(ctx: zmq.Context, endpoint: str, peers: int, timeout_s: f
     biggest teaching map, at least a header); ``timeout_s``: how long a blocking send may wait."""
     sock = ctx.socket(zmq.ROUTER)
     sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
-    # Handover lets a reconnecting peer take its routing id back. (Issue 13 asks for it off with CURVE;
-    # with it off, a CURVE connection after a refused duplicate routing id was never read in
-    # tests/runtime/test_security.py, so it stays on: a member's messages on a slot's routing id with
-    # another key are refused by the coordinator, and routing ids carry a random nonce.)
-    sock.setsockopt(zmq.ROUTER_HANDOVER, 1)
+    # ROUTER_HANDOVER: a new connection with a routing id in use takes it over (and the messages sent
+    # to it). With CURVE it is off, so that a member holding a valid key cannot take over another
+    # member's routing id: libzmq then keeps the first connection and never reads a duplicate's
+    # messages (router_t::identify_peer; the duplicate is an anonymous pipe from then on). Nothing
+    # relies on handover: every peer process picks a fresh routing id (host:pid:nonce), a restart or a
+    # supervisor starts new processes, and a peer whose connection was dead for long enough that its
+    # libzmq gives up on it (the ZMTP heartbeat timeout, runtime.heartbeat_timeout_s) and reconnects
+    # under the same id has missed its heartbeats for about as long: it is faulted, and its successor
+    # process after the restart has a new id (docs/security.md; tests/runtime/test_security.py).
+    # Without CURVE the port is the only gate, and handover lets a reconnect take its id back at once.
+    sock.setsockopt(zmq.ROUTER_HANDOVER, 0 if curve is not None else 1)
     sock.setsockopt(zmq.LINGER, 0)
     sock.setsockopt(zmq.SNDHWM, max(16, 8 * peers))
     sock.setsockopt(zmq.RCVHWM, max(16, 8 * peers))

@@ -57,30 +57,40 @@ def wait_exit(procs, name, timeout=120):
     return procs.wait(name, timeout=timeout)
 
 
-def test_a_lost_worker_is_readmitted_after_the_restart(tmp_path, reference):
+@pytest.mark.parametrize("curve", [False, True], ids=["plain", "curve"])
+def test_a_lost_worker_is_readmitted_after_the_restart(tmp_path, reference, curve):
     """Worker 1's host freezes (SIGSTOP) at step 7; its supervisor (this test) starts a new worker 1 at
     once, which is told to retry (the run is in progress) until the coordinator sees the fault; then the
-    restart STOPs worker 0, whose supervisor starts it again, and both are admitted to incarnation 1."""
+    restart STOPs worker 0, whose supervisor starts it again, and both are admitted to incarnation 1.
+    With CURVE too (no ROUTER_HANDOVER there: readmission never relies on it, every worker process
+    connects with a routing id of its own while the frozen one still holds its connection and key)."""
+    from coteach.runtime.security import generate_keys
+
+    keys = generate_keys(tmp_path / "keys", 2) if curve else None
+    secure = ["--set", "runtime.curve=true", "--set", f"runtime.keys_dir={keys}"] if curve else []
+    worker_keys = ["--keys", str(keys)] if curve else []
     procs = Procs(tmp_path / "logs")
     try:
-        endpoint = coordinator(procs, tmp_path / "run", "--set", "runtime.max_restarts=1")
+        endpoint = coordinator(procs, tmp_path / "run", "--set", "runtime.max_restarts=1", *secure)
         for r in range(2):
-            worker(procs, f"worker{r}", endpoint, r, tmp_path / f"host{r}")
+            worker(procs, f"worker{r}", endpoint, r, tmp_path / f"host{r}", *worker_keys)
         procs.wait_for("coordinator", r"\nstep 7/", 120)
         frozen = procs.procs["worker1"]
         os.kill(frozen.pid, signal.SIGSTOP)
-        worker(procs, "worker1-again", endpoint, 1, tmp_path / "host1")
+        worker(procs, "worker1-again", endpoint, 1, tmp_path / "host1", *worker_keys)
         procs.wait_for("worker1-again", r"not admitted yet \(the run is in progress", 120)
         procs.wait_for("coordinator", r"restart 1/1: incarnation 1, continuing at step 5", 120)
         os.killpg(frozen.pid, signal.SIGKILL)  # the frozen host's process, gone for good
         assert wait_exit(procs, "worker0") == 0  # STOPped by the restart ...
         assert "stopped by the coordinator (restart after a fault" in procs.log("worker0")
-        worker(procs, "worker0-again", endpoint, 0, tmp_path / "host0")  # ... and started again
+        worker(procs, "worker0-again", endpoint, 0, tmp_path / "host0", *worker_keys)  # ... and started again
         assert wait_exit(procs, "coordinator", 180) == 0, procs.log("coordinator")[-3000:]
         assert f"done after {STEPS} steps" in procs.log("coordinator")
         for name in ("worker0-again", "worker1-again"):
             assert wait_exit(procs, name) == 0, procs.log(name)[-2000:]
         assert "peers restored from step 5" in procs.log("coordinator")
+        if curve:
+            assert "(CURVE, 2 allow-listed keys)" in procs.log("coordinator")
         assert trace(tmp_path / "run") == reference
     finally:
         procs.kill_all()

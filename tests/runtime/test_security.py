@@ -114,7 +114,16 @@ def _poll_until(coord, cond, timeout=10.0):
         coord._poll_once(0.05, step=-1, want=None, got={})
 
 
+def _poll_for(coord, seconds):
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        coord._poll_once(0.05, step=-1, want=None, got={})
+
+
 def test_coordinator_admits_by_key_and_rejects_foreign_keys_on_a_slot(tmp_path):
+    """With CURVE the ROUTER has no handover: a second connection on a routing id in use is never read
+    and never sent to, whoever holds its key, so no member can take over another's routing id (and the
+    messages sent to it); connections with fresh routing ids are read as before."""
     keys = generate_keys(tmp_path / "keys", 2)
     rogue = generate_keys(tmp_path / "rogue", 1)
     allow = load_allowlist(keys).for_peers(2)
@@ -128,20 +137,21 @@ def test_coordinator_admits_by_key_and_rejects_foreign_keys_on_a_slot(tmp_path):
     def dealer(curve, rid):
         s = peer_socket(cctx, coord.endpoint, rid, 1.0, 5.0, curve)
         socks.append(s)
+        assert s.poll(5000, zmq.POLLOUT)  # the handshake passed
         return s
 
     try:
         # an unknown key never completes the handshake: nothing can even be sent
         own = load_client_keys(rogue, 0)
         intruder_keys = CurveKeys(own.public, own.secret, server_public=load_server_keys(keys).public)
-        intruder = dealer(intruder_keys, b"intruder")
+        intruder = peer_socket(cctx, coord.endpoint, b"intruder", 1.0, 5.0, intruder_keys)
+        socks.append(intruder)
         assert intruder.poll(1500, zmq.POLLOUT) == 0
         assert auth.gate.denied >= 1
         assert not coord.sock.poll(0)
 
         # peer1's key asking for rank 0 gets rank 1
         a = dealer(load_client_keys(keys, 1), b"a")
-        assert a.poll(5000, zmq.POLLOUT)
         protocol.send(a, protocol.hello("toy", None, pid=11, host="h", rank=0))
         _poll_until(coord, lambda: 1 in coord.slots)
         assert coord.slots[1].routing_id == b"a" and 0 not in coord.slots
@@ -149,30 +159,55 @@ def test_coordinator_admits_by_key_and_rejects_foreign_keys_on_a_slot(tmp_path):
         welcome = protocol.recv(a)
         assert welcome.kind == protocol.WELCOME and welcome.fields["rank"] == 1
 
-        # peer0's key on a's heartbeat routing id: rejected, not a life sign of a; a is not blamed
+        # peer0's key on a's heartbeat routing id, before a's own heartbeat socket: refused, not a life
+        # sign of a, and a is not blamed
         coord.slots[1].last_seen = 0.0
         x = dealer(load_client_keys(keys, 0), b"a/hb")
-        assert x.poll(5000, zmq.POLLOUT)
         protocol.send(x, protocol.ping(1))
         _poll_until(coord, lambda: coord.rejected["identity"] == 1)
         assert coord.slots[1].last_seen == 0.0 and coord.slots[1].bad == 0
 
-        # a's own key on its heartbeat id: a life sign
+        # a second connection on that routing id, even with a's own key, is never read: no handover
+        # (this one is a's; a member that learnt a's routing id and nonce could keep a's heartbeats
+        # out this way, and a would be faulted for missing them: a denial of service, never a takeover)
         hb = dealer(load_client_keys(keys, 1), b"a/hb")
-        assert hb.poll(5000, zmq.POLLOUT)
         protocol.send(hb, protocol.ping(2))
+        protocol.send(x, protocol.ping(3))  # the first connection keeps the id: still read, still refused
+        _poll_until(coord, lambda: coord.rejected["identity"] == 2)
+        _poll_for(coord, 1.0)
+        assert coord.slots[1].last_seen == 0.0 and coord.rejected["identity"] == 2
+
+        # peer0's key on a's data routing id: its HELLO is never read, and what the coordinator sends
+        # to a still reaches a, not the thief
+        thief = dealer(load_client_keys(keys, 0), b"a")
+        protocol.send(thief, protocol.hello("toy", None, pid=13, host="h", rank=0))
+        _poll_for(coord, 1.0)
+        assert sorted(coord.slots) == [1] and coord.rejected["hello"] == 0
+        coord._send(b"a", protocol.ping(7))
+        assert a.poll(5000)
+        got = protocol.recv(a)
+        assert got.kind == protocol.PING and got.fields["seq"] == 7
+        assert thief.poll(1000) == 0
+        # a's own messages on its data id are still life signs
+        protocol.send(a, protocol.ping(4))
         _poll_until(coord, lambda: coord.slots[1].last_seen > 0.0)
-        assert coord.rejected["identity"] == 1
 
         # the same key again on a new routing id cannot take a second slot
         again = dealer(load_client_keys(keys, 1), b"again")
-        assert again.poll(5000, zmq.POLLOUT)
         protocol.send(again, protocol.hello("toy", None, pid=12, host="h", rank=0))
         _poll_until(coord, lambda: coord.rejected["hello"] == 1)
         assert again.poll(5000)
         reply = protocol.recv(again)
         assert reply.kind == protocol.REJECT and "already taken" in reply.fields["reason"]
         assert sorted(coord.slots) == [1]
+
+        # after all the refused duplicates, a connection with a fresh routing id is read and admitted
+        fresh = dealer(load_client_keys(keys, 0), b"fresh")
+        protocol.send(fresh, protocol.hello("toy", None, pid=14, host="h", rank=1))
+        _poll_until(coord, lambda: 0 in coord.slots)
+        assert coord.slots[0].routing_id == b"fresh" and coord.rejected["hello"] == 1
+        assert fresh.poll(5000) and protocol.recv(fresh).fields["rank"] == 0
+        assert thief.poll(0) == 0  # the thief of a's id was never answered at all
     finally:
         for s in socks:
             s.close(0)
@@ -180,6 +215,36 @@ def test_coordinator_admits_by_key_and_rejects_foreign_keys_on_a_slot(tmp_path):
         coord.close()
         auth.stop()
         ctx.destroy(linger=0)
+
+
+def test_without_curve_a_reconnect_takes_its_routing_id_back(tmp_path):
+    """Without CURVE (the port is the only gate) the ROUTER keeps handover on: a new connection with a
+    member's routing id (a reconnect) is read and sent to at once."""
+    run = toy_run()
+    ctx = zmq.Context()
+    coord = Coordinator(toy_task(run), run, tmp_path / "run", run_id="r1", config_text="task: toy\n",
+                        bind="tcp://127.0.0.1:*")
+    socks = []
+    try:
+        first = peer_socket(ctx, coord.endpoint, b"p", 1.0, 5.0)
+        socks.append(first)
+        assert first.poll(5000, zmq.POLLOUT)
+        protocol.send(first, protocol.hello("toy", None, pid=11, host="h", rank=0))
+        _poll_until(coord, lambda: 0 in coord.slots)
+        assert protocol.recv(first).kind == protocol.WELCOME
+        coord.slots[0].last_seen = 0.0
+        second = peer_socket(ctx, coord.endpoint, b"p", 1.0, 5.0)  # the same id, a new connection
+        socks.append(second)
+        assert second.poll(5000, zmq.POLLOUT)
+        protocol.send(second, protocol.ping(1))
+        _poll_until(coord, lambda: coord.slots[0].last_seen > 0.0)
+        coord._send(b"p", protocol.ping(9))
+        assert second.poll(5000) and protocol.recv(second).fields["seq"] == 9
+    finally:
+        for s in socks:
+            s.close(0)
+        coord.close()
+        ctx.term()
 
 
 def test_curve_coordinator_requires_an_allow_list(tmp_path):
