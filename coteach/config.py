@@ -43,6 +43,14 @@ from coteach.tasks import TASKS, TaskEntry
 
 _RUN_KEYS = {f.name for f in dataclasses.fields(RunConfig)}
 
+#: The ``runtime`` keys that only place the computation (where and how the peers run, how faults are
+#: handled, how often to checkpoint): left out of :meth:`Config.config_hash`, and the only keys
+#: ``--resume`` may change. Everything else (the schedule, the task's sections, runtime.peers,
+#: topology, threads, device, ...) changes what is computed.
+PLACEMENT_KEYS = ("kind", "transport", "bind", "telemetry_bind", "faults", "keys_dir", "curve", "max_restarts",
+                  "heartbeat_ivl_s", "heartbeat_timeout_s", "join_timeout_s", "step_deadline_factor",
+                  "step_deadline_floor_s", "pin_cores", "checkpoint_every")
+
 
 @dataclass(frozen=True)
 class Config:
@@ -63,22 +71,40 @@ class Config:
     def yaml_text(self) -> str:
         return yaml.safe_dump(self.to_mapping(), sort_keys=False)
 
+    def computation(self) -> dict[str, Any]:
+        """The mapping of what determines the computation: everything but :data:`PLACEMENT_KEYS`."""
+        data = self.to_mapping()
+        data["runtime"] = {k: v for k, v in data["runtime"].items() if k not in PLACEMENT_KEYS}
+        return data
+
     def config_hash(self) -> str:
         """Hash of what determines the computation (runtime placement and fault drills excluded)."""
-        data = self.to_mapping()
-        rt = dict(data["runtime"])
-        for key in ("kind", "transport", "bind", "telemetry_bind", "faults", "keys_dir", "curve",
-                    "max_restarts", "heartbeat_ivl_s", "heartbeat_timeout_s", "join_timeout_s",
-                    "step_deadline_factor", "step_deadline_floor_s", "pin_cores", "checkpoint_every"):
-            rt.pop(key, None)
-        data["runtime"] = rt
-        canonical = yaml.safe_dump(data, sort_keys=True)
+        canonical = yaml.safe_dump(self.computation(), sort_keys=True)
         return hashlib.sha256(canonical.encode()).hexdigest()[:16]
 
     def replace_run(self, **runtime_changes: Any) -> "Config":
         rt = dataclasses.replace(self.run.runtime, **runtime_changes)
         rt.validate()
         return dataclasses.replace(self, run=dataclasses.replace(self.run, runtime=rt))
+
+
+def flat_items(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested mapping as ``{"section.key": value}`` (lists and other values are leaves)."""
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(flat_items(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+def computation_changes(before: Config, after: Config) -> list[tuple[str, Any, Any]]:
+    """``(dotted key, value before, value after)`` for every setting outside the runtime's placement
+    whose value differs between two configs, in key order (a key one of them lacks has None)."""
+    a, b = flat_items(before.computation()), flat_items(after.computation())
+    return [(k, a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
 
 
 def config_from_mapping(data: Mapping[str, Any]) -> Config:

@@ -14,8 +14,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from coteach.config import Config, load_config
-from coteach.runtime.config import ConfigError
+from coteach.config import PLACEMENT_KEYS, Config, computation_changes, flat_items, load_config
+from coteach.runtime.config import ConfigError, read_yaml
 from coteach.runtime.coordinator import RunFailed
 from coteach.runtime.local import LocalRuntime, RunObserver, RunResult
 from coteach.runtime.run_dir import RunInfo, create_run_dir, default_run_dir, open_run_dir
@@ -69,17 +69,43 @@ def command_line_overrides(args: argparse.Namespace) -> list[str]:
     return overrides
 
 
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def resume_config(run_dir: str | os.PathLike, cfg_path: Path, overrides: Sequence[str], recorded_hash: str,
+                  where: str = "") -> Config:
+    """The run's own config (``cfg_path``, its config.yaml) with the ``--resume`` overrides applied; a
+    ConfigError naming the setting if they change the computation (only :data:`PLACEMENT_KEYS` may
+    change), or if the run's config no longer has the hash the run recorded."""
+    base = load_config(str(cfg_path))
+    cfg = load_config(str(cfg_path), overrides) if overrides else base
+    changes = computation_changes(base, cfg)
+    if changes:
+        key, old, new = changes[0]
+        more = (f" (so {'do' if len(changes) > 2 else 'does'} {', '.join(k for k, _, _ in changes[1:])})"
+                if len(changes) > 1 else "")
+        raise ConfigError(
+            f"--resume {run_dir}{where}: {key} {_short(old)} -> {_short(new)} changes the computation{more}; "
+            f"a resumed run keeps its settings, only placement may change (runtime.{', '.join(PLACEMENT_KEYS)})")
+    if cfg.config_hash() != recorded_hash:
+        written = flat_items(read_yaml(str(cfg_path)))
+        unwritten = [k for k in flat_items(cfg.computation()) if k not in written]
+        why = (f"its config.yaml lacks {', '.join(unwritten[:5])} (written by another version of coteach)"
+               if unwritten else "its config.yaml was edited, or written by a version of coteach that hashed "
+               "its settings differently")
+        raise ConfigError(f"--resume {run_dir}{where}: the run's config hashes to {cfg.config_hash()}, not to the "
+                          f"{recorded_hash} it was started with: {why}")
+    return cfg
+
+
 def resolve_config(args: argparse.Namespace) -> tuple[Config, Path, bool]:
     """The config of this launch and its run folder; with --resume, the run's own config."""
     overrides = command_line_overrides(args)
     if args.resume:
         info, cfg_path = open_run_dir(args.resume)
-        cfg = load_config(str(cfg_path), overrides)
-        if cfg.config_hash() != info.config_hash:
-            raise ConfigError(
-                f"--resume {args.resume}: the overrides change the computation (config hash "
-                f"{cfg.config_hash()} != {info.config_hash}); only runtime placement may change on resume")
-        return cfg, Path(args.resume), True
+        return resume_config(args.resume, cfg_path, overrides, info.config_hash), Path(args.resume), True
     if not args.config:
         raise ConfigError(f"{getattr(args, 'command', None) or 'launch'}: --config is required "
                           f"(e.g. --config configs/demo.yaml) unless --resume is given")

@@ -8,7 +8,10 @@ networks (``init_from``), and only once stage ``k`` has finished. The stages run
 runs N more steps of the current stage and stops there, as for a single run.
 
 ``coteach launch --resume RUN`` continues: finished stages are skipped, a started stage resumes from its
-last checkpoint, and the remaining stages start as planned.
+last checkpoint, and the remaining stages start as planned. As for a single run, only placement may
+change on resume (``--set runtime.transport=...``, ``--runtime``: coteach.config.PLACEMENT_KEYS); every
+stage's config is checked before anything trains, and an override that changes the computation is an
+error naming the setting and the stage.
 """
 from __future__ import annotations
 
@@ -19,9 +22,8 @@ from pathlib import Path
 from coteach.config import load_config, load_stages
 from coteach.data.base import DatasetError
 from coteach.runtime.checkpoint import CheckpointError, atomic_write, read_latest
-from coteach.runtime.config import ConfigError
 from coteach.runtime.run_dir import RunDirError, create_run_dir, default_run_dir, open_run_dir
-from launcher.launch import command_line_overrides, train_run
+from launcher.launch import command_line_overrides, resume_config, train_run
 
 STAGES_FILE = "stages.json"
 
@@ -44,9 +46,9 @@ def _plan(args: argparse.Namespace) -> tuple[Path, list[tuple[str, Path]], dict[
             stages = [(str(s["name"]), top / str(s["folder"])) for s in raw["stages"]]
         except (OSError, ValueError, KeyError, TypeError):
             raise RunDirError(f"{top / STAGES_FILE}: malformed (expected the stage list coteach wrote)") from None
-        if [o for o in overrides if not o.startswith("runtime.")]:
-            raise ConfigError("--resume of a staged run: only runtime placement (--set runtime.*, --runtime) "
-                              "may change")
+        for name, folder in stages:  # every stage's settings checked before any stage trains
+            info, cfg_path = open_run_dir(folder)
+            resume_config(top, cfg_path, overrides, info.config_hash, where=f" (stage {name})")
         return top, stages, {}
     top = Path(args.run_dir) if args.run_dir else default_run_dir(args.config)
     if (top / STAGES_FILE).exists() or (top / "run.json").exists():
@@ -69,11 +71,12 @@ def _plan(args: argparse.Namespace) -> tuple[Path, list[tuple[str, Path]], dict[
 def launch_stages(args: argparse.Namespace) -> int:
     top, stages, tasks = _plan(args)
     resume_cmd = f"coteach launch --resume {top}"
-    runtime_overrides = [o for o in command_line_overrides(args) if o.startswith("runtime.")] if args.resume else []
+    overrides = command_line_overrides(args) if args.resume else []  # a fresh launch's are in each config.yaml
     print(f"coteach: staged run {top}: " + " -> ".join(name for name, _ in stages), flush=True)
     for index, (name, stage_dir) in enumerate(stages):
         info, cfg_path = open_run_dir(stage_dir)
-        cfg = load_config(str(cfg_path), runtime_overrides)
+        cfg = (resume_config(top, cfg_path, overrides, info.config_hash, where=f" (stage {name})") if args.resume
+               else load_config(str(cfg_path)))
         total = cfg.run.schedule.total_steps
         done = _steps_done(stage_dir)
         if done >= total:

@@ -91,8 +91,14 @@ def test_staged_launch_runs_both_stages_and_resume_reproduces_it(tmp_path):
     p = coteach("launch", "--config", str(path), "--run-dir", str(parts), "--no-live", "--steps", "1")
     assert p.returncode == 0 and "stopped at step 1 of 2" in p.stdout, p.stdout + p.stderr
     assert not (parts / "stage2-finetune" / "checkpoints").exists()  # not started before pretrain ends
-    for _ in range(3):
-        p = coteach("launch", "--resume", str(parts), "--no-live", "--steps", "1")
+    # a resume may not change the computation of any stage (the first one named), only placement
+    p = coteach("launch", "--resume", str(parts), "--no-live", "--steps", "1", "--set", "schedule.lr=0.1")
+    line = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(line) == 1, p.stdout + p.stderr
+    assert f"--resume {parts} (stage pretrain): schedule.lr 0.001 -> 0.1 changes the computation" in line[0]
+    assert "stopped at step" not in p.stdout
+    for extra in (["--set", "runtime.checkpoint_every=1"], [], []):
+        p = coteach("launch", "--resume", str(parts), "--no-live", "--steps", "1", *extra)
         assert p.returncode == 0, p.stderr
     p = coteach("launch", "--resume", str(parts), "--no-live")
     assert p.returncode == 0 and "pretrain: done (2 steps), skipped" in p.stdout, p.stdout
