@@ -101,7 +101,7 @@ def test_a_stop_during_checkpoint_acks_over_tcp_restarts_and_replays_the_flow_tr
     from tests.runtime.test_distributed import Recorder, assert_gone
 
     common = dict(schedule__epochs=4, schedule__epoch_size=3, runtime__checkpoint_every=3,
-                  runtime__heartbeat_timeout_s=8.0, runtime__join_timeout_s=60.0)
+                  runtime__heartbeat_timeout_s=10.0, runtime__join_timeout_s=60.0)
     faulty = tiny_flow_config(kind="distributed", runtime__transport="tcp", runtime__max_restarts=1,
                               runtime__faults=["stop:1:6@ckpt"], **common)
     rec = Recorder()
