@@ -121,13 +121,18 @@ def stopped_run(tmp_path_factory):
      "runtime.threads 1 -> 2 changes the computation;"),
     ("coordinator", ["--bind", "tcp://127.0.0.1:0", "--set", "seed=3"], "seed 0 -> 3 changes the computation"),
 ])
-def test_resume_refuses_overrides_that_change_the_computation(stopped_run, command, args, message):
+def test_resume_refuses_overrides_that_change_the_computation(stopped_run, command, args, message, capsys):
+    """In process (the refusal comes before anything starts; the command line's own exit path is
+    test_errors_are_one_line_with_status_2's)."""
+    from launcher.cli import main
+
     files = {p: p.read_bytes() for p in sorted(stopped_run.rglob("*")) if p.is_file()}
-    p = coteach(command, "--resume", str(stopped_run), "--no-live", *args)
-    assert p.returncode == 2, p.stdout + p.stderr
-    assert "Traceback" not in p.stderr
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and f"--resume {stopped_run}: {message}" in lines[0], p.stderr
+    status = main([command, "--resume", str(stopped_run), "--no-live", *args])
+    out, err = capsys.readouterr()
+    assert status == 2, out + err
+    assert "Traceback" not in err and not out.strip(), out
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and f"--resume {stopped_run}: {message}" in lines[0], err
     assert "only placement may change (runtime.kind, transport," in lines[0]
     assert {p: p.read_bytes() for p in sorted(stopped_run.rglob("*")) if p.is_file()} == files  # untouched
 

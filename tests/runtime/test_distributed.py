@@ -156,10 +156,15 @@ def fault_bound_s(kind, rt):
     return {"kill": 0.0, "stop": rt.heartbeat_timeout_s, "hang": rt.step_deadline_floor_s}[kind] + 2.0
 
 
+@pytest.fixture(scope="module")
+def clean_with_sleep(tmp_path_factory):
+    """The fault-free trace of the fault tests' config, once for all of them, from the local runtime
+    (test_distributed_equals_local_bitwise: the distributed one equals it bit for bit)."""
+    return run_local(toy_config(sleep=0.03, checkpoint_every=5), tmp_path_factory.mktemp("clean") / "run")
+
+
 @pytest.mark.parametrize("kind", ["kill", "stop", "hang"])
-def test_fault_is_detected_in_bound_and_restart_reproduces_the_trace(tmp_path, kind):
-    clean = toy_config(sleep=0.03, checkpoint_every=5)
-    run_distributed(clean, tmp_path / "clean")
+def test_fault_is_detected_in_bound_and_restart_reproduces_the_trace(tmp_path, kind, clean_with_sleep):
     faulty = toy_config(sleep=0.03, checkpoint_every=5, max_restarts=1, faults=[f"{kind}:1:12"])
     rec = Recorder()
     result = run_distributed(faulty, tmp_path / "faulty", observer=rec)
@@ -169,9 +174,8 @@ def test_fault_is_detected_in_bound_and_restart_reproduces_the_trace(tmp_path, k
     last_good = max(t for t, s in rec.steps if s == 11)
     bound = fault_bound_s(kind, faulty.run.runtime)
     assert faults[0][0] - last_good < bound, f"{kind} detected after {faults[0][0] - last_good:.2f} s (bound {bound} s)"
-    a = read_metrics(tmp_path / "clean" / "metrics.jsonl")
     b = read_metrics(tmp_path / "faulty" / "metrics.jsonl")
-    assert losses(a) == losses(b)
+    assert len(b) == 60 and losses(b) == losses(clean_with_sleep)
     assert len({p["pid"] for p in rec.peers}) == 4  # two incarnations of two peers
     assert_gone([p["pid"] for p in rec.peers])
 
