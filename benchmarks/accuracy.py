@@ -89,6 +89,7 @@ VARIANTS = (
 )
 BASELINES = (("zero", "zero flow"), ("farneback", "OpenCV Farneback"), ("dis_fast", "OpenCV DIS fast"),
              ("dis_medium", "OpenCV DIS medium"))
+BASELINE_TITLES = dict(BASELINES)
 DATASETS = ("synthetic", "middlebury", "sintel-clean", "sintel-final", "kitti2012", "chairs")
 DATASET_TITLES = {"synthetic": "synthetic val", "middlebury": "Middlebury", "sintel-clean": "Sintel clean",
                   "sintel-final": "Sintel final", "kitti2012": "KITTI 2012", "chairs": "Chairs"}
@@ -189,12 +190,18 @@ def score(predict, datasets: dict[str, list]) -> dict[str, dict]:
         t0 = time.perf_counter()
         summary, _ = run_metrics(samples, predict)
         out[name] = {"aepe": float(summary["all/epe"]), "fl_all": float(summary.get("all/fl", float("nan"))),
+                     "s40_aepe": finite_or_none(summary.get("s40+/epe")),   # None: no pixel moves 40+ px
                      "seconds_per_pair": (time.perf_counter() - t0) / len(samples)}
     return out
 
 
-def mean_over(networks: list[dict], dataset: str, key: str) -> float:
-    return float(np.mean([n[dataset][key] for n in networks]))
+def finite_or_none(value) -> float | None:
+    return None if value is None or not np.isfinite(value) else float(value)
+
+
+def mean_over(networks: list[dict], dataset: str, key: str) -> float | None:
+    values = [n[dataset].get(key) for n in networks]
+    return None if any(v is None for v in values) else float(np.mean(values))
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -216,7 +223,8 @@ def run(args: argparse.Namespace) -> dict:
             networks.append(score(predict, datasets))
         results["variants"][variant.name] = {
             "what": variant.what, **info, "run_dir": str(run_dir), "networks": networks,
-            "mean": {d: {"aepe": mean_over(networks, d, "aepe"), "fl_all": mean_over(networks, d, "fl_all")}
+            "mean": {d: {"aepe": mean_over(networks, d, "aepe"), "fl_all": mean_over(networks, d, "fl_all"),
+                         "s40_aepe": mean_over(networks, d, "s40_aepe")}
                      for d in datasets}}
         print(f"[{variant.name}] " + "  ".join(f"{DATASET_TITLES[d]} {results['variants'][variant.name]['mean'][d]['aepe']:.3f}"
                                                 for d in datasets), flush=True)
@@ -279,7 +287,7 @@ def markdown(results: dict) -> str:
         "lower is better.", ""]
     head = ["row"] + [f"{DATASET_TITLES[d]} AEPE" for d in ds]
     if "kitti2012" in ds:
-        head.append("KITTI 2012 Fl-all")
+        head += ["KITTI 2012 Fl-all", "KITTI 2012 s40+ AEPE"]
     head.append("train wall s")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
 
@@ -287,6 +295,8 @@ def markdown(results: dict) -> str:
         c = [f"{mean[d]['aepe']:.3f}" for d in ds]
         if "kitti2012" in ds:
             c.append(f"{100 * mean['kitti2012']['fl_all']:.1f} %")
+            s40 = mean["kitti2012"].get("s40_aepe")  # absent from studies scored before the bin was added
+            c.append("-" if s40 is None else f"{s40:.2f}")
         return c
 
     for name, v in results["variants"].items():
@@ -295,6 +305,8 @@ def markdown(results: dict) -> str:
     if results.get("default_weights"):
         d = results["default_weights"]
         lines.append("| " + " | ".join([f"**{d['what']}**"] + cells(d["mean"]) + ["-"]) + " |")
+    for name, extra in results.get("extra_rows", {}).items():   # networks scored by hand, e.g. a recipe's
+        lines.append("| " + " | ".join([extra["what"]] + cells(extra["mean"]) + ["-"]) + " |")
     for name, b in results["baselines"].items():
         lines.append("| " + " | ".join([b["what"]] + cells(b["mean"]) + ["-"]) + " |")
     if results.get("json"):
@@ -334,12 +346,37 @@ def targets(results: dict) -> list[str]:
         r = v["pair"]["mean"]["synthetic"]["aepe"] / v["pair-neither"]["mean"]["synthetic"]["aepe"]
         out.append(f"- FMM + CMM beat neither on the synthetic validation set: pair/pair-neither = {r:.3f}: {mark(r < 1)}")
     d = results.get("default_weights")
-    if d and "middlebury" in d["mean"] and "farneback" in b:
-        ours, fb = d["mean"]["middlebury"]["aepe"], b["farneback"]["mean"]["middlebury"]["aepe"]
-        dis = b.get("dis_fast", {}).get("mean", {}).get("middlebury", {}).get("aepe")
-        out.append(f"- the default weights beat Farneback on Middlebury: {ours:.3f} vs {fb:.3f}: {mark(ours < fb)}"
-                   + (f" (DIS fast {dis:.3f})" if dis is not None else ""))
+    if not d:
+        return out
+    # the default weights' targets (issue 10): each against the baseline it must beat
+    for dataset, key, rival, label in (
+            ("kitti2012", "aepe", "farneback", "KITTI 2012 AEPE"), ("kitti2012", "fl_all", "farneback", "KITTI 2012 Fl-all"),
+            ("sintel-clean", "aepe", "dis_fast", "Sintel alley_1 clean"),
+            ("sintel-final", "aepe", "dis_fast", "Sintel alley_1 final"),
+            ("middlebury", "aepe", "farneback", "Middlebury"), ("chairs", "aepe", "dis_fast", "FlyingChairs")):
+        if dataset not in d["mean"] or rival not in b or dataset not in b[rival]["mean"]:
+            continue
+        ours, theirs = d["mean"][dataset][key], b[rival]["mean"][dataset][key]
+        fmt = (lambda x: f"{100 * x:.1f} %") if key == "fl_all" else (lambda x: f"{x:.3f}")  # noqa: E731
+        aim = b.get("dis_medium", {}).get("mean", {}).get(dataset, {}).get(key)
+        out.append(f"- the default weights beat {BASELINE_TITLES[rival]} on {label}: {fmt(ours)} vs {fmt(theirs)}: "
+                   f"{mark(ours < theirs)}" + (f" (DIS medium {fmt(aim)})" if aim is not None else ""))
     return out
+
+
+#: In the Markdown report, everything from this line on is kept when the study is rewritten (the other
+#: benchmarks' measured sections live there).
+KEEP_MARKER = "<!-- sections below are not written by benchmarks/accuracy.py -->"
+
+
+def write_report(path: Path, table: str) -> None:
+    """Write the study's ``table`` to ``path``, keeping what follows :data:`KEEP_MARKER` there."""
+    kept = ""
+    if path.is_file():
+        old = path.read_text(encoding="utf-8")
+        if KEEP_MARKER in old:
+            kept = "\n" + old[old.index(KEEP_MARKER):]
+    path.write_text(table + kept, encoding="utf-8")
 
 
 def main(argv=None) -> int:
@@ -362,7 +399,7 @@ def main(argv=None) -> int:
     table = markdown(results)
     print(table)
     if args.markdown:
-        Path(args.markdown).write_text(table, encoding="utf-8")
+        write_report(Path(args.markdown), table)
     print(f"results: {json_path}" + (f", {args.markdown}" if args.markdown else ""))
     return 0
 

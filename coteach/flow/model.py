@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.nn as nn
@@ -90,6 +91,10 @@ class ModelConfig:
     normalize_features: bool = dataclasses.field(
         default=True, metadata={"help": "centre and L2-normalise features before the cost volume "
                                          "(UFlow); makes the cost a cosine similarity"})
+    fmm_self_features: Literal["normalized", "raw"] = dataclasses.field(
+        default="normalized", metadata={"help": "features of the FMM's self-correlation: the decoder's "
+                                                 "(normalised) ones, or the raw pyramid's (networks trained "
+                                                 "before the two were made one)"})
     output_level: int = dataclasses.field(
         default=2, metadata=_meta(1, 16, "finest decoded level (2 = 1/4 resolution)"))
 
@@ -408,7 +413,8 @@ class AMFlow(nn.Module):
                 if self.fmm is not None:
                     assert images1 is not None and images2 is not None
                     # self-correlation of the features the cost volume correlates (c1, normalised)
-                    flow = self.fmm[str(level)](flow, c1, images1[level - 1], images2[level - 1])
+                    own = c1 if cfg.fmm_self_features == "normalized" else x1
+                    flow = self.fmm[str(level)](flow, own, images1[level - 1], images2[level - 1])
                 # Small, but it decides the layout of the concatenation fed to the decoder.
                 flow = channels_last(flow)
                 x2_warped = warp(c2, flow)

@@ -27,7 +27,9 @@ class ScheduleConfig:
     lambda2_start: float = field_with(0.4, bounds=(0.0, 1.0))
     lambda2_ramp: float = field_with(0.2, bounds=(0.0, 1.0))
     lr: float = field_with(1e-4, bounds=(0.0, None))
-    lr_decay: float = field_with(1.0, bounds=(0.0, 1.0), help="lr multiplier per epoch")
+    lr_decay: float = field_with(0.98, bounds=(0.0, 1.0),
+                                 help="lr multiplier per epoch (exponential decay, the paper's; 0.98 "
+                                      "over the default 100 epochs ends at 0.13 x lr)")
 
     def validate(self) -> None:
         if self.lambda2_start + self.lambda2_ramp > 1.0:

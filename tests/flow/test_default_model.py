@@ -32,15 +32,24 @@ def test_the_package_ships_small_default_weights_with_their_recipe():
     assert recipe["command"].startswith("coteach launch") and "synthetic validation" in recipe["selected_by"]
 
 
-def test_default_weights_give_finite_flow_of_the_right_shape_on_a_real_pair():
+def test_default_weights_beat_zero_flow_on_middlebury_rubberwhale():
+    """Middlebury RubberWhale (colour, GT known): finite flow of the input's shape, and an AEPE below
+    zero flow's (the default weights are not on the zero-flow plateau)."""
     if not PAIR.is_dir():
         pytest.skip(f"real Middlebury pair not found at {PAIR} (set COTEACH_DATA)")
+    from coteach.data.formats import read_flo
+    from coteach.eval.metrics import aepe
+
     img1, img2 = read_image(PAIR / "frame10.png"), read_image(PAIR / "frame11.png")
+    gt = read_flo(DATA / "middlebury" / "other-gt-flow" / "RubberWhale" / "flow10.flo")
+    known = np.all(np.abs(gt) < 1e9, axis=-1)
     trained = load_trained(None)                       # no --checkpoint: the default weights
     with torch.no_grad():
         flow = predict_flow(trained.model, images_to_tensor(img1[None], "cpu"), images_to_tensor(img2[None], "cpu"))
     assert flow.shape == (1, 2, *img1.shape[:2]) and torch.isfinite(flow).all()
-    assert float(flow.abs().mean()) > 0.05              # it moves: not the zero-flow plateau
+    pred = flow[0].permute(1, 2, 0).numpy()
+    ours, zero = aepe(pred, gt, known), aepe(np.zeros_like(gt), gt, known)
+    assert ours < 0.8 * zero, (ours, zero)
 
 
 def test_default_weights_on_an_odd_sized_synthetic_pair():

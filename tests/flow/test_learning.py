@@ -1,12 +1,13 @@
-"""A short local co-teaching run on synthetic data learns flow (unsupervised).
+"""A short local co-teaching run on synthetic data learns flow with the full CoT-AMFlow objective.
 
-Recipe (measured on one core; see the report of the run that added it): 64x64 pairs of pure
-background motion (``layers: 0``, ``background_motion: 16``: shifts up to 8 px plus a small
-rotation/zoom), a 2-level AMFlow decoding levels 2 and 1 (1/4, 1/2) with narrow decoder, no FMM,
-CMM or context network, and ``model.normalize_features`` (UFlow's feature normalisation before the
-cost volume: without it the raw cost is ~1e-4 flat at initialisation and the network sits on a
-zero-flow plateau for hundreds of steps). Census loss at 1/2 resolution, Adam at 2e-3, batch 4,
-no augmentation and no self-supervision (lambda2 = 0).
+The objective is the paper's, every part on: FMM and CMM, the occlusion-masked photometric term with the
+partner's maps, R(T) filtering (R = 1 in epoch 0, then 0.2), second-order smoothness and, from 40 % of
+the run, self-supervision (lambda2 ramping to 0.15) with the augmentation transforms. The network is
+reduced to run in a few minutes: a 2-level AMFlow (decoding 1/4 and 1/2) with a narrow decoder and no
+context network, on 64x64 pairs of background motion (``layers: 0``, ``background_motion: 16``: shifts
+up to 8 px plus a small rotation/zoom), Adam at 2e-3, batch 4. Which of two networks leaves the
+zero-flow plateau first depends on its initialisation (here one at ~100 steps, the other at ~150); both
+are well below zero flow by step 250.
 """
 from __future__ import annotations
 
@@ -26,12 +27,12 @@ STEPS = 250
 def _config(peers: int, topology: str):
     return config_from_mapping({
         "task": "flow", "seed": 1, "batch_size": 4,
-        "schedule": {"epochs": 1, "epoch_size": STEPS, "lr": 2e-3, "lambda2_max": 0.0},
+        "schedule": {"epochs": 5, "epoch_size": STEPS // 5, "lr": 2e-3, "lambda2_max": 0.15,
+                     "lambda2_start": 0.4, "lambda2_ramp": 0.2},
         "runtime": {"kind": "local", "peers": peers, "topology": topology, "threads": 1},
         "model": {"channels": [16, 32], "decoder_channels": [32, 32, 24, 16, 8], "output_level": 1,
-                  "fmm": False, "cmm": False, "context": False, "normalize_features": True},
+                  "fmm": True, "cmm": True, "context": False, "normalize_features": True},
         "loss": {"scale": 0.5},
-        "augment": {"enabled": False},
         "data": {"samples": 10000,
                  "synthetic": {"height": 64, "width": 64, "layers": 0, "background_motion": 16}},
     })
@@ -66,11 +67,16 @@ def test_short_unsupervised_run_learns_flow(tmp_path):
     ph_before = [_photometric(peer, b1, b2) for peer in rt.peers]
     result = rt.train()
     assert result.steps_done == STEPS
+    final = {rec["peer"]: rec for rec in result.final}
+    assert all(final[r]["loss_ss"] > 0 and final[r]["lambda2"] > 0 for r in final)   # self-supervision ran
+    assert final[0]["R"] < 1.0                                                     # the filter was on
 
+    ratios = []
     for rank, (peer, before) in enumerate(zip(rt.peers, ph_before)):
         after = _photometric(peer, b1, b2)
         epe = float((predict_flow(peer.model, v1, v2) - gt).norm(dim=1).mean())
+        ratios.append(epe / zero_epe)
         print(f"peer {rank}: photometric {before:.2f} -> {after:.2f}; "
               f"EPE {epe:.3f} vs zero flow {zero_epe:.3f} ({epe / zero_epe:.2f}x)")
-        assert after < 0.8 * before, (rank, before, after)
-        assert epe <= 0.7 * zero_epe, (rank, epe, zero_epe)
+        assert after < 0.9 * before, (rank, before, after)
+    assert max(ratios) <= 0.6, ratios      # both networks well below zero flow (measured: 0.32, 0.30)

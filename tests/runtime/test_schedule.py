@@ -36,3 +36,11 @@ def test_learning_rate_decays_exponentially_per_epoch():
 def test_total_steps():
     assert CFG.total_steps == 1000
     assert math.isclose(plan_step(CFG, 999).R, 0.2)
+
+
+def test_default_learning_rate_decays_exponentially():
+    """The paper decays the rate exponentially; a default of 1.0 would silently train at a constant rate."""
+    cfg = ScheduleConfig()
+    assert cfg.lr_decay < 1.0
+    assert learning_rate(cfg, cfg.epochs - 1) < 0.2 * learning_rate(cfg, 0)
+    assert learning_rate(cfg, 10) == pytest.approx(cfg.lr * cfg.lr_decay ** 10)

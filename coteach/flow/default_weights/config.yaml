@@ -35,6 +35,7 @@ runtime:
 init_from: runs/accuracy/pair
 model:
   fmm: true
+  fmm_self_features: raw   # trained before the FMM self-correlation used the normalised features
   cmm: true
   channels:
   - 16

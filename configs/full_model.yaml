@@ -1,0 +1,47 @@
+# The default weights' recipe: the paper's AMFlow (6 levels 16..192 channels, context network, FMM and
+# CMM at every decoded level; ~2.4 M parameters), two networks co-teaching (pair), unsupervised, on a CPU.
+#   coteach launch --config configs/full_model.yaml --run-dir runs/full_model
+#   python benchmarks/ship_default.py runs/full_model/stage2-large --out coteach/flow/default_weights
+# Stage 1 (128x128, embedded noise textures, motions to ~40 px) leaves the zero-flow plateau: the coarse
+# levels' photometric term is L1+SSIM, whose gradient at zero flow points at the motion where census's
+# barely does (benchmarks/photometric_gradient.py, docs/decisions.md). Stage 2 (192x320) refines both
+# networks on pairs textured from real frames (../shared/data/frames: KITTI and DAVIS frames, never an
+# evaluation image), a third grey, with log-uniform motions to 80 px (KITTI's tail), self-supervision on.
+# Measured on a 2-core VM: stage 1 ~1.5 s/step, stage 2 ~5 s/step per pinned core (BENCHMARKS.md).
+task: flow
+seed: 1
+batch_size: 4
+schedule:
+  tau: 0.8
+runtime:
+  kind: distributed
+  peers: 2
+  topology: pair
+  checkpoint_every: 100
+  max_restarts: 2          # a spurious fault on a loaded machine restarts from the last checkpoint
+  heartbeat_timeout_s: 20.0
+model:
+  fmm: true
+  cmm: true
+  context: true
+optim:
+  modulation_lr_scale: 0.1
+loss:
+  photometric: census
+  coarse_photometric: l1_ssim
+  scale: 0.5
+data:
+  kind: synthetic
+  samples: 100000
+stages:
+  - name: small
+    schedule: {epochs: 7, epoch_size: 100, lr: 0.0004, lr_decay: 1.0, lambda2_max: 0.0}
+    data:
+      synthetic: {height: 128, width: 128, layers: 2, max_translation: 12.0, background_motion: 32.0}
+  - name: large
+    schedule: {epochs: 5, epoch_size: 100, lr: 0.0002, lr_decay: 0.9, lambda2_max: 0.15,
+               lambda2_start: 0.6, lambda2_ramp: 0.2}
+    data:
+      synthetic: {height: 192, width: 320, layers: 3, max_translation: 30.0, background_motion: 80.0,
+                  motion_distribution: log, texture: images, texture_root: ../shared/data/frames,
+                  grey_fraction: 0.33, seed: 2}
