@@ -106,3 +106,18 @@ def test_grey_fraction_renders_that_share_of_pairs_in_grey_and_changes_nothing_e
             assert np.array_equal(a.img1, b.img1)
         flags.append(is_grey)
     assert 10 <= sum(flags) <= 30
+
+
+def test_log_motion_has_a_long_tail_and_keeps_the_uniform_pairs_unchanged():
+    base = SyntheticConfig(height=64, width=96, layers=1, background_motion=60.0, max_translation=20.0, seed=4)
+    uniform_before = make_sample(base, 3)
+    log = SyntheticConfig(**{**base.__dict__, "motion_distribution": "log"})
+    mags = np.array([np.linalg.norm(make_sample(log, i).flow, axis=-1).mean() for i in range(40)])
+    uniform = np.array([np.linalg.norm(make_sample(base, i).flow, axis=-1).mean() for i in range(40)])
+    # many small motions and a tail past 40 px (measured: median 7.7, 4 of 40 pairs above 40; the uniform
+    # draw with the same bounds: median 25.8, none above 40)
+    assert np.median(mags) < 0.5 * np.median(uniform)
+    assert (mags > 40.0).sum() >= 2 and (uniform > 40.0).sum() == 0
+    again = make_sample(log, 5)
+    np.testing.assert_array_equal(again.flow, make_sample(log, 5).flow)    # deterministic
+    np.testing.assert_array_equal(make_sample(base, 3).flow, uniform_before.flow)
