@@ -1,7 +1,7 @@
 """Running a trained AMFlow on images of any size.
 
 The network needs H and W to be multiples of ``2 ** len(cfg.channels)`` (64 by default). The input is
-padded at the bottom and right by replicating the last row/column (DESIGN: "pad inputs to a multiple
+padded at the bottom and right by replicating the last row/column (docs/design.md: "pad inputs to a multiple
 of 64 and crop the output back"), so the flow at every original pixel keeps its meaning and scale.
 """
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """AMFlow: ARFlow's PWC-Lite with the flow modulation (FMM) and cost modulation (CMM) modules.
 
-Data flow for one direction (DESIGN section 3), pyramid level ``l`` = stride ``2**l``::
+Data flow for one direction (docs/design.md section 3), pyramid level ``l`` = stride ``2**l``::
 
     img1, img2 [B,3,H,W] --FeaturePyramid (once per image)--> x^l [B,channels[l-1],H/2^l,W/2^l]
 
@@ -20,7 +20,7 @@ input size (values scaled accordingly, so ``x4`` for the default 1/4 output leve
 coarser levels' flows ``F^{output_level+1} .. F^L`` (1/8 .. 1/64 by default), each in pixels of its
 own level; the default model returns 5 flows.
 
-Decisions where DESIGN/the paper leave a choice:
+Decisions where docs/design.md/the paper leave a choice:
 
 - the decoder and the context network are shared by all levels (PWC-Lite); the FMM and the CMM are
   per level (``fmm["3"]`` is level 3's), since they are small (~24 k and ~20 k parameters) and what
@@ -63,7 +63,7 @@ from coteach.flow.ops import (
 from coteach.runtime.config import ConfigError
 
 LEAKY_SLOPE = 0.1
-REDUCED_CHANNELS = 32  # per-level 1x1 conv of x1 (DESIGN: "per-level 1x1 conv of x1 to 32 channels")
+REDUCED_CHANNELS = 32  # per-level 1x1 conv of x1 (docs/design.md section 3)
 CONTEXT_LAYERS = ((128, 1), (128, 2), (128, 4), (96, 8), (64, 16), (32, 1))  # (channels, dilation)
 
 

@@ -7,7 +7,7 @@ For network i taught by j (``O_j`` = the teacher's occlusion maps, thresholded b
     L_ss = sum psi(||S(T(F12)) - F*12||_2) * S(O~12_j) / sum S(O~12_j)
     L    = L_ph + lambda1 * L_sm + lambda2 * L_ss
 
-Everything is computed at ``scale`` x the input resolution (DESIGN section 6: computing photometric
+Everything is computed at ``scale`` x the input resolution (docs/design.md section 5: computing photometric
 and smoothness terms at 1/2 resolution halves the step time); coarser pyramid levels add photometric
 terms with ``level_weights``.
 """

@@ -1,6 +1,6 @@
 """Differentiable building blocks of AMFlow, in plain PyTorch (no CUDA extension, no torchvision).
 
-Conventions (DESIGN section 3):
+Conventions (docs/design.md section 3):
 
 - tensors are ``[B, C, H, W]``; flows are ``[B, 2, H, W]`` with channel 0 = x (u, to the right) and
   channel 1 = y (v, down), in pixels of the tensor they live on;
@@ -206,7 +206,7 @@ def warp(img: Tensor, flow: Tensor, padding_mode: str = "border") -> Tensor:
     """Backward warp ``out(p) = img(p + flow(p))``, bilinear.
 
     ``img [B, C, H, W]``, ``flow [B, 2, H, W]`` (pixels, channel 0 = x) -> ``[B, C, H, W]``.
-    ``padding_mode`` as in ``grid_sample`` ("border" by default, as DESIGN asks for warps).
+    ``padding_mode`` as in ``grid_sample`` ("border" by default, as docs/design.md asks for warps).
     """
     if flow.dim() != 4 or flow.shape[0] != img.shape[0] or flow.shape[1] != 2 \
             or flow.shape[2:] != img.shape[2:]:
@@ -254,7 +254,7 @@ def modulated_deformable_filter(cost: Tensor, weight: Tensor, offset: Tensor, ma
       582 ms) against ``"grid_sample"``. Pixel coordinates are used directly, so integer positions
       are exact.
     - ``"grid_sample"``: one ``grid_sample(padding_mode="zeros", align_corners=True)`` per tap, the
-      formulation DESIGN names; kept as the reference and for devices where it is the faster one.
+      formulation docs/design.md names; kept as the reference and for devices where it is the faster one.
       Faster on channels-last input (CPU: ~3x).
     """
     b, c, h, w = cost.shape

@@ -1,6 +1,6 @@
 """The coordinator: owns the data order and the schedule, relays teaching maps, commits checkpoints.
 
-One step (DESIGN section 4)::
+One step (docs/design.md section 4)::
 
     STEP{run_id, incarnation, step, epoch, R, lambda2, lr} + batch + theta  -> every peer
     MAPS{step} + teaching maps                                              <- every peer

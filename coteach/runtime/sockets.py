@@ -1,4 +1,4 @@
-"""ZeroMQ sockets of the runtime, with the options DESIGN section 4 decided, and endpoint helpers.
+"""ZeroMQ sockets of the runtime, with the options docs/design.md section 4 decided, and endpoint helpers.
 
 - coordinator: ROUTER with ROUTER_MANDATORY, LINGER 0, bounded HWM, MAXMSGSIZE from what the task's
   peers can send, a send timeout (a member whose queue stays full is a fault), TCP keepalives and
