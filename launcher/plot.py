@@ -12,10 +12,10 @@ A plot whose keys the run's task does not log (the toy task has no loss parts) i
 from __future__ import annotations
 
 import argparse
-import json
 from collections import defaultdict
 from pathlib import Path
 
+from coteach.runtime.metrics import MetricsError, read_metrics
 from coteach.runtime.run_dir import RunDirError
 from launcher.errors import UsageError
 
@@ -40,18 +40,11 @@ def read_records(run_dir: Path) -> list[dict]:
         raise RunDirError(f"{run_dir}: run folder not found")
     if not path.is_file():
         raise RunDirError(f"{run_dir}: no metrics.jsonl (not a coteach run folder, or no step finished yet)")
-    records = []
-    with open(path, encoding="utf-8") as fh:
-        for n, line in enumerate(fh, 1):
-            line = line.strip()
-            if not line:
-                continue
-            try:
-                rec = json.loads(line)
-            except ValueError:
-                raise UsageError(f"{path}:{n}: not a JSON line (file damaged?)") from None
-            if isinstance(rec, dict) and isinstance(rec.get("step"), int) and isinstance(rec.get("peer"), int):
-                records.append(rec)
+    try:  # the runtime's reader: a torn last line (a run cut short) is left out, damage elsewhere named
+        every = read_metrics(path)
+    except MetricsError as exc:
+        raise UsageError(f"{exc} (file damaged?)") from None
+    records = [rec for rec in every if isinstance(rec.get("step"), int) and isinstance(rec.get("peer"), int)]
     if not records:
         raise UsageError(f"{path}: no step records yet; nothing to plot")
     return records

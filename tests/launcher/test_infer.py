@@ -245,3 +245,14 @@ def test_help(sub, capsys):
     with pytest.raises(SystemExit) as exit_:
         main([sub, "--help"])
     assert exit_.value.code == 0 and "usage: coteach " + sub in capsys.readouterr().out
+
+
+def test_plot_reads_a_run_whose_last_metrics_line_is_torn(tmp_path):
+    """A run cut short mid-write leaves a torn last line: plot reads what is whole (as a resume does)."""
+    from launcher import plot
+
+    run = tmp_path / "run"
+    run.mkdir()
+    rec = {"step": 0, "epoch": 0, "peer": 0, "loss": 1.0, "loss_ph": 1.0}
+    (run / "metrics.jsonl").write_text(json.dumps(rec) + "\n" + '{"step": 1, "pe')
+    assert [r["step"] for r in plot.read_records(run)] == [0]
