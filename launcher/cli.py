@@ -86,24 +86,28 @@ def build_parser() -> argparse.ArgumentParser:
     mon.set_defaults(func=_lazy("launcher.monitor", "monitor"))
 
     inf = sub.add_parser("infer", help="run a trained network on image pairs, folders of frames or videos",
-                         description="Write .flo (or KITTI PNG) flow and a colour-coded PNG per pair of frames, "
-                                     "optionally an mp4 of frames and flow side by side.")
+                         description="Write the task's map and a colour-coded PNG per pair (flow: .flo or KITTI "
+                                     "PNG per pair of frames; --task stereo: a KITTI disparity PNG per "
+                                     "LEFT RIGHT pair), optionally an mp4 of views and maps side by side.")
     from launcher.infer import add_arguments as infer_args
 
     infer_args(inf)
     inf.set_defaults(func=_lazy("launcher.infer", "infer"))
 
     ev = sub.add_parser("eval", help="score a checkpoint or an OpenCV baseline on a dataset with ground truth",
-                        description="AEPE, Fl-all, 1/3/5 px outliers, noc/occ, per sample; a rich table and "
-                                    "optionally JSON. --method evaluates OpenCV's classical methods instead.")
+                        description="The task's metrics per sample (flow: AEPE, Fl-all, 1/3/5 px outliers, "
+                                    "noc/occ; --task stereo: EPE, D1-all, bad-1/2/3, all and noc); a rich "
+                                    "table and optionally JSON. --method evaluates OpenCV's classical methods "
+                                    "instead.")
     from launcher.evaluate import add_arguments as eval_args
 
     eval_args(ev)
     ev.set_defaults(func=_lazy("launcher.evaluate", "evaluate"))
 
     exp = sub.add_parser("export", help="export a trained network as TorchScript or ONNX",
-                         description="Export a checkpoint's network: two padded images in, the full-resolution "
-                                     "forward flow out, traced for one input size.")
+                         description="Export a checkpoint's network: two padded images in, the task's "
+                                     "full-resolution map out (flow: the forward flow; --task stereo: the left "
+                                     "disparity), traced for one input size.")
     from launcher.export import add_arguments as export_args
 
     export_args(exp)

@@ -1,8 +1,10 @@
-"""``coteach export``: a checkpoint's AMFlow as TorchScript or ONNX (see coteach/flow/export.py).
+"""``coteach export``: a checkpoint's network as TorchScript or ONNX, through its task's tools.
 
-The graph takes two images ``[B, 3, H, W]`` (floats in [0, 1], padded to the model's multiple) and
-returns the full-resolution forward flow ``[B, 2, H, W]``; it is traced for one input size
-(``--size``, default the run's training size rounded up to the multiple, and ``--batch``).
+``--task`` (default flow) picks the task (coteach/tasks/tools.py). The graph takes two images
+``[B, 3, H, W]`` (floats in [0, 1], padded to the model's multiple) and returns the task's full-resolution
+map of the first (flow: the forward flow ``[B, 2, H, W]``; stereo: the left disparity ``[B, 1, H, W]``,
+docs/stereo.md); it is traced for one input size (``--size``, default the run's training size rounded up
+to the multiple, and ``--batch``).
 """
 from __future__ import annotations
 
@@ -11,12 +13,14 @@ import importlib.util
 from pathlib import Path
 
 from launcher.errors import UsageError
+from launcher.tools import add_task_argument, task_name, task_tools
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_task_argument(p)
     p.add_argument("--checkpoint", metavar="CKPT",
                    help="a run folder (its latest checkpoint), a manifest.json, or a peer .pt file next to one "
-                        "(default: the default weights shipped with coteach)")
+                        "(default: the task's default weights, where coteach ships them)")
     p.add_argument("--format", required=True, choices=["torchscript", "onnx"], help="what to write")
     p.add_argument("--out", required=True, metavar="FILE", help="the file to write (e.g. flow.pt, flow.onnx)")
     p.add_argument("--peer", type=int, help="which network of the checkpoint (default 0, or the .pt file's)")
@@ -41,30 +45,19 @@ def _size(text: str | None, default: tuple[int, int], multiple: int) -> tuple[in
 
 
 def export(args: argparse.Namespace) -> int:
-    from coteach.flow.export import MIN_ONNX_OPSET, export_onnx, export_torchscript
-    from coteach.flow.trained import load_trained
-
+    tools = task_tools(task_name(args))
     if args.format == "onnx":
         if importlib.util.find_spec("onnx") is None:
             raise UsageError("--format onnx needs the onnx package: install it with `.venv/bin/pip install onnx` "
                              "(or `pip install onnx`)")
-        if args.opset < MIN_ONNX_OPSET:
-            raise UsageError(f"--opset {args.opset}: ONNX export needs opset >= {MIN_ONNX_OPSET} (GridSample)")
+        if args.opset < tools.min_onnx_opset:
+            raise UsageError(f"--opset {args.opset}: ONNX export needs opset >= {tools.min_onnx_opset} (GridSample)")
     if args.batch < 1:
         raise UsageError(f"--batch {args.batch}: must be >= 1")
-    trained = load_trained(args.checkpoint, args.peer, "cpu")
-    h, w = _size(args.size, trained.data_size, trained.model_cfg.multiple)
+    network = tools.load(args.checkpoint, args.peer, "cpu")
+    h, w = _size(args.size, network.data_size, network.multiple)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"run_dir": str(trained.run_dir), "run_id": trained.run_id, "step": trained.step,
-            "peer": trained.peer}
-    if args.format == "torchscript":
-        export_torchscript(trained.model, out, args.batch, h, w, meta)
-        how = "torch.jit.load(FILE)(img1, img2)"
-    else:
-        export_onnx(trained.model, out, args.batch, h, w, opset=args.opset)
-        how = "inputs img1, img2, output flow"
-    print(f"coteach: {args.format} of {trained.describe()} in {out}: two [{args.batch}, 3, {h}, {w}] images "
-          f"(floats in [0, 1], padded to a multiple of {trained.model_cfg.multiple}) -> flow "
-          f"[{args.batch}, 2, {h}, {w}] ({how})", flush=True)
+    signature = tools.export(network, args.format, out, args.batch, h, w, args.opset)
+    print(f"coteach: {args.format} of {network.label} in {out}: {signature}", flush=True)
     return 0

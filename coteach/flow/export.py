@@ -16,6 +16,9 @@ so the export computes bit for bit what the model computes). For ONNX, the corre
 shifted products, the CMM filter its ``grid_sample`` implementation and the channels-last copies
 plain tensors (ONNX has no ``as_strided``, weighted ``embedding_bag`` or in-place ``copy_``); equal up
 to float rounding.
+
+:func:`save_torchscript`, :func:`save_onnx` and :func:`traceable` take any two-image network built of
+AMFlow's parts (the stereo task's export uses them, coteach/stereo/export.py).
 """
 from __future__ import annotations
 
@@ -23,7 +26,8 @@ import contextlib
 import json
 import os
 import warnings
-from typing import Iterator
+from types import ModuleType
+from typing import Any, Iterator, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -98,19 +102,30 @@ def _same(x: Tensor) -> Tensor:
     return x
 
 
+#: the names a traced network's module calls that :func:`traceable` swaps (see the module docstring)
+_SWAPPED = ("correlation", "modulated_deformable_filter", "channels_last")
+
+
 @contextlib.contextmanager
-def _traceable(onnx: bool) -> Iterator[None]:
-    saved = (model_module.correlation, model_module.modulated_deformable_filter, model_module.channels_last)
-    model_module.correlation = _shifted_correlation if onnx else _direct_correlation
+def traceable(onnx: bool, modules: Sequence[ModuleType] = (model_module,)) -> Iterator[None]:
+    """While tracing: in every module of ``modules`` (default coteach.flow.model; a network built of its
+    parts, like coteach/stereo/model.py, passes its own module too), the correlation, the CMM filter and
+    the channels-last copies become their traceable (``onnx``: ONNX-exportable) equivalents."""
+    swaps = {"correlation": _shifted_correlation if onnx else _direct_correlation}
     if onnx:
-        model_module.modulated_deformable_filter = _grid_sample_filter
-        model_module.channels_last = _same  # memory layout means nothing in ONNX (and in-place copy_ is not in it)
+        swaps["modulated_deformable_filter"] = _grid_sample_filter
+        swaps["channels_last"] = _same  # memory layout means nothing in ONNX (and in-place copy_ is not in it)
+    saved = [(m, name, getattr(m, name)) for m in modules for name in _SWAPPED if hasattr(m, name)]
+    for m, name, _ in saved:
+        if name in swaps:
+            setattr(m, name, swaps[name])
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # TracerWarnings for every shape check: expected, see above
             yield
     finally:
-        model_module.correlation, model_module.modulated_deformable_filter, model_module.channels_last = saved
+        for m, name, value in saved:
+            setattr(m, name, value)
 
 
 def example_inputs(batch: int, height: int, width: int, device: str = "cpu") -> tuple[Tensor, Tensor]:
@@ -127,23 +142,43 @@ def check_shape(model: AMFlow, height: int, width: int) -> None:
                          f"(the model has {model.cfg.num_levels} levels); pad the frames to it")
 
 
+def save_torchscript(wrapper: nn.Module, path: str | os.PathLike, inputs: tuple[Tensor, Tensor],
+                     info: dict[str, Any], modules: Sequence[ModuleType] = (model_module,)) -> torch.jit.ScriptModule:
+    """Trace ``wrapper`` (two ``[B, 3, H, W]`` images -> one tensor) on ``inputs``, put it behind the shape
+    check and save it to ``path`` with ``info`` (and the input shape) as the extra file ``coteach.json``."""
+    batch, _, height, width = inputs[0].shape
+    wrapper.eval()
+    with traceable(False, modules), torch.no_grad():
+        traced = torch.jit.trace(wrapper, inputs, check_trace=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        scripted = torch.jit.script(_ShapeChecked(traced, batch, height, width))
+    info = dict(info, input_shape=[batch, 3, height, width])
+    scripted.save(str(path), _extra_files={"coteach.json": json.dumps(info, indent=2)})
+    return scripted
+
+
+def save_onnx(wrapper: nn.Module, path: str | os.PathLike, inputs: tuple[Tensor, Tensor], input_names: list[str],
+              output_name: str, opset: int = 17, modules: Sequence[ModuleType] = (model_module,)) -> None:
+    """Export ``wrapper`` (two ``[B, 3, H, W]`` images -> one tensor) traced on ``inputs`` as ONNX (opset >= 16)."""
+    if opset < MIN_ONNX_OPSET:
+        raise ValueError(f"ONNX opset {opset}: need >= {MIN_ONNX_OPSET} (GridSample)")
+    wrapper.eval()
+    with traceable(True, modules), torch.no_grad():
+        torch.onnx.export(wrapper, inputs, str(path), input_names=input_names, output_names=[output_name],
+                          opset_version=opset, dynamo=False)
+
+
 def export_torchscript(model: AMFlow, path: str | os.PathLike, batch: int, height: int, width: int,
                        meta: dict | None = None) -> torch.jit.ScriptModule:
     """Trace ``model`` for ``[batch, 3, height, width]`` inputs and save it to ``path``."""
     check_shape(model, height, width)
     model.eval()
-    wrapper = FlowExport(model).eval()
     inputs = example_inputs(batch, height, width, next(model.parameters()).device.type)
-    with _traceable(onnx=False), torch.no_grad():
-        traced = torch.jit.trace(wrapper, inputs, check_trace=False)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        scripted = torch.jit.script(_ShapeChecked(traced, batch, height, width))
-    info = dict(meta or {}, input_shape=[batch, 3, height, width], output_shape=[batch, 2, height, width],
+    info = dict(meta or {}, output_shape=[batch, 2, height, width],
                 inputs="img1, img2: float32 [B,3,H,W] in [0,1], padded (replicate) to a multiple of "
                        f"{model.cfg.multiple}", output="forward flow [B,2,H,W] in pixels, channel 0 = x")
-    scripted.save(str(path), _extra_files={"coteach.json": json.dumps(info, indent=2)})
-    return scripted
+    return save_torchscript(FlowExport(model), path, inputs, info)
 
 
 def export_onnx(model: AMFlow, path: str | os.PathLike, batch: int, height: int, width: int,
@@ -153,8 +188,5 @@ def export_onnx(model: AMFlow, path: str | os.PathLike, batch: int, height: int,
         raise ValueError(f"ONNX opset {opset}: need >= {MIN_ONNX_OPSET} (GridSample)")
     check_shape(model, height, width)
     model.eval()
-    wrapper = FlowExport(model).eval()
     inputs = example_inputs(batch, height, width, next(model.parameters()).device.type)
-    with _traceable(onnx=True), torch.no_grad():
-        torch.onnx.export(wrapper, inputs, str(path), input_names=["img1", "img2"], output_names=["flow"],
-                          opset_version=opset, dynamo=False)
+    save_onnx(FlowExport(model), path, inputs, ["img1", "img2"], "flow", opset)

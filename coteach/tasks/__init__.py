@@ -5,28 +5,34 @@ time :attr:`TaskEntry.config_cls` or :attr:`TaskEntry.build` is used. So the reg
 task (the task modules import :mod:`coteach.tasks.torch_peer` from this package without a cycle),
 and a command that needs one task loads only that one. Adding a task is one line here; neither
 ``coteach/runtime`` nor ``launcher/`` changes (the launcher learns what to show of a task's metrics
-from :attr:`TaskEntry.scalars`).
+from :attr:`TaskEntry.scalars`, and runs ``coteach eval``, ``infer`` and ``export`` through the
+task's :attr:`TaskEntry.tools`, :class:`coteach.tasks.tools.TaskTools`).
 """
 from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Optional
 
 from coteach.runtime.run_config import RunConfig
 from coteach.runtime.task import Task
 from coteach.tasks.scalars import DEFAULT_SCALARS, Scalar
 
+if TYPE_CHECKING:
+    from coteach.tasks.tools import TaskTools
+
 
 @dataclass(frozen=True)
 class TaskEntry:
     """A registered task: ``module`` holds the config dataclass ``config_name`` and the task class
-    (or factory) ``task_name``, called as ``build(task_config, run_config)``."""
+    (or factory) ``task_name``, called as ``build(task_config, run_config)``; ``tools`` (optional) names
+    the module whose ``TOOLS`` serves ``coteach eval``, ``infer`` and ``export`` (coteach/tasks/tools.py)."""
 
     name: str
     module: str
     config_name: str
     task_name: str
+    tools: Optional[str] = None
 
     @property
     def config_cls(self) -> type:
@@ -41,6 +47,13 @@ class TaskEntry:
         """What the task's peers report (its class's ``scalars``, :mod:`coteach.tasks.scalars`)."""
         return tuple(getattr(self.build, "scalars", DEFAULT_SCALARS))
 
+    @property
+    def task_tools(self) -> "TaskTools":
+        """The task's ``TOOLS`` (imported on first use); a LookupError for a task that declares none."""
+        if self.tools is None:
+            raise LookupError(no_tools_message(self.name))
+        return getattr(importlib.import_module(self.tools), "TOOLS")
+
 
 def scalars_of(task: str | None) -> tuple[Scalar, ...]:
     """The scalars of the registered task ``task``; :data:`DEFAULT_SCALARS` for another or None."""
@@ -48,8 +61,28 @@ def scalars_of(task: str | None) -> tuple[Scalar, ...]:
     return entry.scalars if entry is not None else DEFAULT_SCALARS
 
 
+def with_tools() -> list[str]:
+    """The registered tasks that declare tools, sorted."""
+    return sorted(name for name, entry in TASKS.items() if entry.tools is not None)
+
+
+def no_tools_message(task: str) -> str:
+    if task not in TASKS:
+        return f"unknown task {task!r} (registered: {', '.join(sorted(TASKS))})"
+    return (f"task {task!r} has no eval/infer/export tools; tasks that have them: {', '.join(with_tools())}")
+
+
+def tools_of(task: str) -> "TaskTools":
+    """The tools of the registered task ``task``; a LookupError with a one-line message for an unknown task
+    or one without tools."""
+    entry = TASKS.get(task)
+    if entry is None:
+        raise LookupError(no_tools_message(task))
+    return entry.task_tools
+
+
 TASKS: dict[str, TaskEntry] = {
-    "flow": TaskEntry("flow", "coteach.flow.task", "FlowConfig", "FlowTask"),
-    "stereo": TaskEntry("stereo", "coteach.stereo.task", "StereoConfig", "StereoTask"),
+    "flow": TaskEntry("flow", "coteach.flow.task", "FlowConfig", "FlowTask", tools="coteach.flow.tools"),
+    "stereo": TaskEntry("stereo", "coteach.stereo.task", "StereoConfig", "StereoTask", tools="coteach.stereo.tools"),
     "toy": TaskEntry("toy", "coteach.toy.task", "ToyConfig", "ToyTask"),
 }

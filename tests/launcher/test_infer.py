@@ -154,11 +154,19 @@ def test_export_onnx_needs_the_onnx_package(run, tmp_path, capsys, monkeypatch):
     assert "pip install onnx" in line
 
 
-def test_export_onnx(run, tmp_path):
-    onnx = pytest.importorskip("onnx")
+def test_export_onnx_gives_the_checkpoint_s_flow(run, tmp_path):
+    onnx = pytest.importorskip("onnx", reason="the test extras (pyproject.toml) install onnx")
+    ort = pytest.importorskip("onnxruntime", reason="the test extras (pyproject.toml) install onnxruntime")
     out = tmp_path / "flow.onnx"
     assert main(["export", "--checkpoint", str(run), "--format", "onnx", "--out", str(out), "--opset", "16"]) == 0
     onnx.checker.check_model(onnx.load(str(out)))
+    gen = torch.Generator().manual_seed(5)
+    img1, img2 = torch.rand(1, 3, 32, 48, generator=gen), torch.rand(1, 3, 32, 48, generator=gen)
+    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    (got,) = session.run(["flow"], {"img1": img1.numpy(), "img2": img2.numpy()})
+    want = predict_flow(load_trained(run).model, img1, img2).numpy()
+    assert got.shape == (1, 2, 32, 48)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
 
 
 # ------------------------------------------------------------------------------------------ plot

@@ -13,8 +13,6 @@ from coteach.tasks import TASKS
 
 ROOT = Path(__file__).resolve().parents[2]
 TASK_PACKAGES = ("coteach.flow", "coteach.stereo", "coteach.toy")
-#: The flow task's own commands (infer, eval, export of AMFlow networks): not yet generic
-FLOW_COMMANDS = {"evaluate.py", "infer.py", "export.py"}
 
 
 def _task_modules_named(path: Path) -> list[str]:
@@ -47,15 +45,37 @@ def test_the_registry_imports_no_task_until_one_is_used():
 
 
 def test_the_launcher_and_the_config_name_no_task_module_outside_the_registry():
-    files = [p for p in sorted((ROOT / "launcher").glob("*.py")) if p.name not in FLOW_COMMANDS]
-    files.append(ROOT / "coteach" / "config.py")
-    assert len(files) >= 10
+    files = sorted((ROOT / "launcher").glob("*.py"))
+    files += [ROOT / "coteach" / "config.py"] + sorted((ROOT / "coteach" / "tasks").glob("*.py"))
+    files.remove(ROOT / "coteach" / "tasks" / "__init__.py")
+    assert len(files) >= 14 and ROOT / "launcher" / "evaluate.py" in files
     bad = {p.name: _task_modules_named(p) for p in files if _task_modules_named(p)}
     assert bad == {}, f"generic modules that name a task module (register it in coteach/tasks instead): {bad}"
-    # the scan sees what it looks for: the flow commands do name coteach.flow, the registry every task
-    assert _task_modules_named(ROOT / "launcher" / "infer.py")
+    # the scan sees what it looks for: a task's tools name its package, the registry every task and its tools
+    assert _task_modules_named(ROOT / "coteach" / "stereo" / "tools.py")
     registry = set(_task_modules_named(ROOT / "coteach" / "tasks" / "__init__.py"))
-    assert registry == {TASKS[n].module for n in TASKS}
+    assert registry == {TASKS[n].module for n in TASKS} | {TASKS[n].tools for n in TASKS if TASKS[n].tools}
+
+
+@pytest.mark.parametrize("name", sorted(n for n in TASKS if TASKS[n].tools))
+def test_every_declared_tools_module_provides_the_tool_interface(name):
+    from coteach.tasks.tools import TaskTools
+
+    tools = TASKS[name].task_tools
+    assert isinstance(tools, TaskTools)
+    assert tools.methods and tools.dataset_kinds and "synthetic" in tools.dataset_kinds
+    assert tools.prediction and tools.predictions and tools.legend and tools.min_onnx_opset >= 1
+
+
+def test_a_task_without_tools_names_the_tasks_that_have_them():
+    from coteach.tasks import tools_of, with_tools
+
+    assert with_tools() == sorted(n for n in TASKS if TASKS[n].tools) and "toy" not in with_tools()
+    with pytest.raises(LookupError) as err:
+        tools_of("toy")
+    assert err.value.args[0] == "task 'toy' has no eval/infer/export tools; tasks that have them: flow, stereo"
+    with pytest.raises(LookupError, match="unknown task 'nope' .registered: flow, stereo, toy"):
+        tools_of("nope")
 
 
 def _one_step_scalars(name: str) -> dict[str, float]:
