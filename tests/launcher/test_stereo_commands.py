@@ -22,6 +22,7 @@ from coteach.stereo.synthetic import StereoSyntheticConfig, make_stereo_sample
 from coteach.stereo.trained import load_trained_stereo
 from coteach.stereo.visualize import NODES, disparity_to_color
 from launcher.cli import main
+from tests.data.layouts import real
 from tests.launcher.test_infer import one_error_line
 
 KITTI = {2012: ("colored_0", "colored_1", "disp_occ", "disp_noc"),
@@ -105,6 +106,19 @@ def test_eval_of_a_method_on_kitti_equals_a_direct_computation(tmp_path, version
         assert result["mean"][key] == pytest.approx(np.mean([e[key] for e in expected.values()]), rel=1e-6)
     assert result["epe"] == result["mean"]["epe"] and result["d1_all"] == result["mean"]["d1_all"]
     assert 0 < result["epe"] < 20 and result["mean"]["noc_epe"] != result["epe"]  # a real match, two regions
+
+
+def test_eval_of_the_baselines_on_the_real_kitti_2012_samples_gives_the_reference_figures(tmp_path):
+    """docs/stereo.md's table (grey frames, disp_occ, mean over the two pairs), through the command."""
+    root = real("kitti2012", "training", "disp_occ").parents[1]
+    figures = {"sgbm": (4.07, 0.153, 4.01, 0.146), "bm": (4.87, 0.244, 4.82, 0.239)}
+    for method, (epe, d1, noc_epe, noc_d1) in figures.items():
+        out = tmp_path / f"{method}.json"
+        assert main(["eval", "--task", "stereo", "--method", method, "--dataset", f"kitti2012:{root}",
+                     "--json", str(out)]) == 0
+        mean = json.loads(out.read_text())["mean"]
+        got = (mean["epe"], mean["d1_all"], mean["noc_epe"], mean["noc_d1"])
+        assert got == pytest.approx((epe, d1, noc_epe, noc_d1), abs=0.006), (method, got)
 
 
 def test_eval_of_a_checkpoint_and_of_zero_disparity_on_the_run_s_held_out_pairs(run, tmp_path, capsys):
@@ -196,6 +210,16 @@ def test_infer_with_a_method_on_a_folder_of_pairs(tmp_path, capsys):
         np.testing.assert_array_equal(raw, np.where(want > 0, np.clip(np.round(want * 256), 1, 65535), 0))
         assert read_image(out / f"{name}_color.png").shape == (48, 96, 3)
     assert (out / "pairs_flow.mp4").stat().st_size > 0
+
+
+def test_infer_example_runs_on_a_sample_pair(tmp_path, capsys):
+    assert main(["infer", "--task", "stereo", "--example", "--method", "sgbm", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "example pair:" in out and "1 disparities" in out and "the disparity of the first pair:" in out
+    written = sorted(p.name for p in tmp_path.glob("*.png") if not p.name.startswith("example_"))
+    assert len(written) == 2 and written[1].endswith("_color.png")
+    raw = cv2.imread(str(tmp_path / written[0]), cv2.IMREAD_UNCHANGED)
+    assert raw.dtype == np.uint16 and (raw > 0).mean() > 0.5
 
 
 def test_infer_input_errors(run, tmp_path, capsys):
