@@ -125,7 +125,7 @@ class Heartbeat(threading.Thread):
 
     def __init__(self, ctx: zmq.Context, opts: PeerOptions, routing_id: bytes):
         super().__init__(daemon=True, name="coteach-heartbeat")
-        self.sock = peer_socket(ctx, opts.connect, routing_id + b"/hb", opts.heartbeat_ivl_s,
+        self.sock = peer_socket(ctx, opts.connect, routing_id + b"/hb",
                                 opts.heartbeat_timeout_s, opts.curve,
                                 max_frame=protocol.MAX_HEADER_BYTES)  # it is sent nothing
         self.ivl = opts.heartbeat_ivl_s
@@ -151,7 +151,7 @@ class PeerProcess:
         self.ctx = zmq.Context()
         nonce = uuid.uuid4().hex[:8]
         self.routing_id = f"{pysocket.gethostname()[:40]}:{os.getpid()}:{nonce}".encode()
-        self.sock = peer_socket(self.ctx, opts.connect, self.routing_id, opts.heartbeat_ivl_s,
+        self.sock = peer_socket(self.ctx, opts.connect, self.routing_id,
                                 opts.heartbeat_timeout_s, opts.curve)
         # IMMEDIATE: with the coordinator gone a send would block for ever; bounded, it raises zmq.Again
         self.sock.setsockopt(zmq.SNDTIMEO, int(max(1.0, 2 * opts.heartbeat_timeout_s) * 1000))

@@ -1,24 +1,37 @@
 """ZeroMQ sockets of the runtime, with the options docs/design.md section 4 decided, and endpoint helpers.
 
 - coordinator: ROUTER with ROUTER_MANDATORY, LINGER 0, bounded HWM, MAXMSGSIZE from what the task's
-  peers can send, a send timeout (a member whose queue stays full is a fault), TCP keepalives and
-  **no ZMTP heartbeats of its own** (see below); ROUTER_HANDOVER only without CURVE (see
+  peers can send, a send timeout (a member whose queue stays full is a fault), TCP keepalives, the
+  retransmission limit below and **no ZMTP heartbeats** (see below); ROUTER_HANDOVER only without CURVE (see
   :func:`coordinator_socket`);
-- peer: DEALER with IMMEDIATE, LINGER 0, ZMTP heartbeats (with a TTL, so the coordinator's side drops
-  a silent peer's connection) and reconnect back-off;
+- peer: DEALER with IMMEDIATE, LINGER 0, TCP keepalives, a retransmission limit (TCP_MAXRT: a connection
+  whose data goes unacknowledged for the heartbeat timeout is dropped and dialled again) and reconnect
+  back-off, and **no ZMTP heartbeats** (see below);
 - telemetry: PUB sockets receive only subscriptions, so their MAXMSGSIZE is tiny (:func:`telemetry_pub`);
 - CURVE (optional): the coordinator is a CURVE server whose ZAP handler admits only allow-listed
   client keys (:mod:`coteach.runtime.security`); ZAP is enforced (ZAP_ENFORCE_DOMAIN).
 
-Why the ROUTER sends no ZMTP heartbeats: libzmq 4.3.5 (the newest release) aborts the process with
-``Assertion failed: !_io_error (src/stream_engine_base.cpp:310)`` when a connection whose input is
-stopped (its receive pipe is full: a stranger flooding faster than the coordinator reads) is closed by
-the other side, and the connection's ZMTP heartbeat timer fires afterwards: ``in_event`` on the hang-up
-sets ``_io_error`` without tearing the engine down, and ``timer_event`` calls ``out_event``, which
-asserts (libzmq issue 4841; the proposed patch, PR 4852, was not merged). Without HEARTBEAT_IVL on the
-ROUTER there is no such timer, so no sequence of messages and disconnects reaches that assert. Peer
-liveness is the application's PING on every peer's ``/hb`` socket; dead TCP connections of strangers
-are dropped by kernel keepalives.
+Why no socket of the runtime sends ZMTP heartbeats: libzmq 4.3.5 (the newest release) aborts the process
+with ``Assertion failed: !_io_error (src/stream_engine_base.cpp:310)`` when a connection whose input is
+stopped (its receive pipe is full: the other side sends faster than the application reads) is closed by
+the other side, and the engine then writes: ``in_event`` on the hang-up sets ``_io_error`` without
+tearing the engine down, and a write follows through one of two unguarded paths (libzmq issue 4841; the
+proposed patch, PR 4852, was not merged):
+
+1. the connection's own ZMTP heartbeat timer fires (``timer_event`` -> ``out_event``): hence no
+   HEARTBEAT_IVL on the ROUTER;
+2. the application reads the full pipe, the engine decodes the bytes it had buffered, and one of them is
+   the other side's ZMTP PING, which is answered at once (``process_heartbeat_message`` -> ``out_event``):
+   hence no HEARTBEAT_IVL on the peers either. This one aborted a coordinator when a link came back after
+   an outage: the application PINGs a peer's heartbeat socket had queued meanwhile arrived at once (more
+   than the ROUTER's RCVHWM), the peer's ZMTP PINGs sat behind them, and the peer then hung up.
+
+``tests/runtime/test_zmtp_abort.py`` shows both sides: a PING behind a full pipe and a hang-up abort a
+bare ROUTER; a peer socket flooding the coordinator's socket and hanging up does not. Peer liveness is
+the application's PING on every peer's ``/hb`` socket; dead TCP connections are dropped by kernel
+keepalives and the retransmission limit. Without CURVE a stranger speaking ZMTP can still send PINGs
+(docs/security.md says what that leaves open); with CURVE a PING is processed only after a handshake
+that ZAP admits.
 """
 from __future__ import annotations
 
@@ -50,18 +63,17 @@ class CurveKeys:
     server_public: bytes | None = None
 
 
-def _heartbeats(sock: zmq.Socket, ivl_s: float, timeout_s: float) -> None:
-    sock.setsockopt(zmq.HEARTBEAT_IVL, max(1, int(ivl_s * 1000)))
-    sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, max(1, int(timeout_s * 1000)))
-    sock.setsockopt(zmq.HEARTBEAT_TTL, max(100, int(timeout_s * 1000)))
-
-
 def _keepalive(sock: zmq.Socket, timeout_s: float) -> None:
     idle = max(1, int(timeout_s))
     sock.setsockopt(zmq.TCP_KEEPALIVE, 1)
     sock.setsockopt(zmq.TCP_KEEPALIVE_IDLE, idle)
     sock.setsockopt(zmq.TCP_KEEPALIVE_INTVL, idle)
     sock.setsockopt(zmq.TCP_KEEPALIVE_CNT, 3)
+
+
+def _retransmit_limit(sock: zmq.Socket, timeout_s: float) -> None:
+    """TCP_MAXRT (TCP_USER_TIMEOUT on Linux): data unacknowledged for ``timeout_s`` drops the connection."""
+    sock.setsockopt(zmq.TCP_MAXRT, max(1000, int(timeout_s * 1000)))
 
 
 def coordinator_socket(ctx: zmq.Context, endpoint: str, peers: int, timeout_s: float, max_frame: int,
@@ -76,7 +88,7 @@ def coordinator_socket(ctx: zmq.Context, endpoint: str, peers: int, timeout_s: f
     # messages (router_t::identify_peer; the duplicate is an anonymous pipe from then on). Nothing
     # relies on handover: every peer process picks a fresh routing id (host:pid:nonce), a restart or a
     # supervisor starts new processes, and a peer whose connection was dead for long enough that its
-    # libzmq gives up on it (the ZMTP heartbeat timeout, runtime.heartbeat_timeout_s) and reconnects
+    # libzmq gives up on it (unacknowledged for runtime.heartbeat_timeout_s: TCP_MAXRT) and reconnects
     # under the same id has missed its heartbeats for about as long: it is faulted, and its successor
     # process after the restart has a new id (docs/security.md; tests/runtime/test_security.py).
     # Without CURVE the port is the only gate, and handover lets a reconnect take its id back at once.
@@ -87,6 +99,7 @@ def coordinator_socket(ctx: zmq.Context, endpoint: str, peers: int, timeout_s: f
     sock.setsockopt(zmq.MAXMSGSIZE, max(int(max_frame), protocol.MAX_HEADER_BYTES))
     sock.setsockopt(zmq.SNDTIMEO, max(1, int(timeout_s * 1000)))
     _keepalive(sock, timeout_s)
+    _retransmit_limit(sock, timeout_s)
     if curve is not None:
         sock.setsockopt(zmq.CURVE_SERVER, 1)
         sock.setsockopt(zmq.CURVE_SECRETKEY, curve.secret)
@@ -106,9 +119,10 @@ def telemetry_pub(ctx: zmq.Context, sndhwm: int, linger_ms: int) -> zmq.Socket:
     return sock
 
 
-def peer_socket(ctx: zmq.Context, endpoint: str, routing_id: bytes, ivl_s: float, timeout_s: float,
+def peer_socket(ctx: zmq.Context, endpoint: str, routing_id: bytes, timeout_s: float,
                 curve: CurveKeys | None = None, max_frame: int = PEER_MAX_FRAME) -> zmq.Socket:
-    """A peer's DEALER (its heartbeat socket receives nothing: pass ``max_frame`` = a header)."""
+    """A peer's DEALER (its heartbeat socket receives nothing: pass ``max_frame`` = a header).
+    ``timeout_s``: the heartbeat timeout, after which an unacknowledged connection is dropped and dialled again."""
     sock = ctx.socket(zmq.DEALER)
     sock.setsockopt(zmq.ROUTING_ID, routing_id)
     sock.setsockopt(zmq.LINGER, 0)
@@ -116,7 +130,8 @@ def peer_socket(ctx: zmq.Context, endpoint: str, routing_id: bytes, ivl_s: float
     sock.setsockopt(zmq.MAXMSGSIZE, max_frame)
     sock.setsockopt(zmq.RECONNECT_IVL, 100)
     sock.setsockopt(zmq.RECONNECT_IVL_MAX, 2000)
-    _heartbeats(sock, ivl_s, timeout_s)
+    _keepalive(sock, timeout_s)
+    _retransmit_limit(sock, timeout_s)
     if curve is not None:
         assert curve.server_public is not None, "a CURVE client needs the server's public key"
         sock.setsockopt(zmq.CURVE_SERVERKEY, curve.server_public)

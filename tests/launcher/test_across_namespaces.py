@@ -79,9 +79,9 @@ def _worker(procs: Procs, net: Hosts, name: str, rank: int, keys: Path, tmp_path
                 prefix=net.prefix(f"host{rank}"))
 
 
-@pytest.mark.parametrize("restarts", [0, pytest.param(1, marks=pytest.mark.xfail(
-    strict=False, reason="known bug, open: the coordinator can abort in libzmq (Assertion !_io_error, "
-    "stream_engine_base.cpp:310) while the cut peer rejoins over CURVE; seen once in three suite runs"))])
+# restarts=1 once aborted the coordinator in libzmq when the cut peer came back (the ZMTP PINGs queued
+# behind its heartbeats; coteach/runtime/sockets.py, tests/runtime/test_zmtp_abort.py): fixed, no xfail
+@pytest.mark.parametrize("restarts", [0, 1])
 @pytest.mark.timeout(900)
 def test_a_link_taken_down_mid_run_is_detected_within_the_heartbeat_bound(tmp_path, reference, restarts):
     net = Hosts(["host0", "host1"])

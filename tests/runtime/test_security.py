@@ -135,7 +135,7 @@ def test_coordinator_admits_by_key_and_rejects_foreign_keys_on_a_slot(tmp_path):
     socks = []
 
     def dealer(curve, rid):
-        s = peer_socket(cctx, coord.endpoint, rid, 1.0, 5.0, curve)
+        s = peer_socket(cctx, coord.endpoint, rid, 5.0, curve)
         socks.append(s)
         assert s.poll(5000, zmq.POLLOUT)  # the handshake passed
         return s
@@ -144,7 +144,7 @@ def test_coordinator_admits_by_key_and_rejects_foreign_keys_on_a_slot(tmp_path):
         # an unknown key never completes the handshake: nothing can even be sent
         own = load_client_keys(rogue, 0)
         intruder_keys = CurveKeys(own.public, own.secret, server_public=load_server_keys(keys).public)
-        intruder = peer_socket(cctx, coord.endpoint, b"intruder", 1.0, 5.0, intruder_keys)
+        intruder = peer_socket(cctx, coord.endpoint, b"intruder", 5.0, intruder_keys)
         socks.append(intruder)
         assert intruder.poll(1500, zmq.POLLOUT) == 0
         assert auth.gate.denied >= 1
@@ -226,14 +226,14 @@ def test_without_curve_a_reconnect_takes_its_routing_id_back(tmp_path):
                         bind="tcp://127.0.0.1:*")
     socks = []
     try:
-        first = peer_socket(ctx, coord.endpoint, b"p", 1.0, 5.0)
+        first = peer_socket(ctx, coord.endpoint, b"p", 5.0)
         socks.append(first)
         assert first.poll(5000, zmq.POLLOUT)
         protocol.send(first, protocol.hello("toy", None, pid=11, host="h", rank=0))
         _poll_until(coord, lambda: 0 in coord.slots)
         assert protocol.recv(first).kind == protocol.WELCOME
         coord.slots[0].last_seen = 0.0
-        second = peer_socket(ctx, coord.endpoint, b"p", 1.0, 5.0)  # the same id, a new connection
+        second = peer_socket(ctx, coord.endpoint, b"p", 5.0)  # the same id, a new connection
         socks.append(second)
         assert second.poll(5000, zmq.POLLOUT)
         protocol.send(second, protocol.ping(1))
