@@ -8,7 +8,8 @@ be and what is written per pair in ``--out`` (named after the pair, sub-folders 
 - stereo (docs/stereo.md): ``LEFT RIGHT`` image files or folders of pairs; ``NAME.png``, the
   disparity as a KITTI 16-bit PNG, and ``NAME_color.png``.
 
-With ``--video``, per input, ``SOURCE_flow.mp4``: the first view and the colour map side by side.
+With ``--video``, per input, ``SOURCE_flow.mp4`` (stereo: ``SOURCE_disparity.mp4``): the first view and
+the colour map side by side.
 CPU by default (``--device cuda`` for a GPU). The network comes from the checkpoint's run folder, or
 without ``--checkpoint`` from the task's default weights where the package ships them (flow does);
 ``--method`` runs a classical method instead. ``--example`` runs on the task's sample pair and, as
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from coteach.tasks.tools import InferOptions, PairSource
+from coteach.tasks.tools import InferOptions
 from launcher.errors import UsageError
 from launcher.tools import add_task_argument, predictor, task_name, task_tools
 
@@ -49,12 +50,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-flow", "--max-value", dest="max_value", type=float, metavar="PX",
                    help="flow magnitude (stereo: disparity) drawn fully saturated (default: each map's largest)")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where the network runs (default cpu)")
-
-
-def collect_sources(inputs: list[str], task: str | None = None) -> list[PairSource]:
-    """The inputs of ``task`` (default flow) as :class:`~coteach.tasks.tools.PairSource` s."""
-    name = task or task_name(argparse.Namespace())
-    return task_tools(name).sources(inputs)
 
 
 class _VideoOut:
@@ -135,7 +130,7 @@ def infer(args: argparse.Namespace) -> int:
     with Progress(*columns, console=stderr, disable=not stderr.is_terminal) as progress:
         bar = progress.add_task("", total=total)
         for source in sources:
-            video = _VideoOut(out / f"{source.name}_flow.mp4", source.fps) if args.video else None
+            video = _VideoOut(out / f"{source.name}_{tools.prediction}.mp4", source.fps) if args.video else None
             try:
                 for pair in source.pairs():
                     if pair.first.shape != pair.second.shape:

@@ -152,6 +152,28 @@ def test_eval_of_a_checkpoint_and_of_zero_disparity_on_the_run_s_held_out_pairs(
         assert row["epe"] == pytest.approx(float(pair.disparity.mean()), rel=1e-5) and row["epe"] > 1
 
 
+def test_eval_on_a_folder_of_pairs_with_disparity_files(tmp_path):
+    cfg = StereoSyntheticConfig(height=48, width=96, layers=2, max_disparity=12.0)
+    gts = {}
+    (tmp_path / "pairs" / "disparity").mkdir(parents=True)
+    for i, name in enumerate(["p1", "p2"]):
+        s = make_stereo_sample(cfg, i)
+        write_image(tmp_path / "pairs" / "left" / f"{name}.png", s.left)
+        write_image(tmp_path / "pairs" / "right" / f"{name}.png", s.right)
+        np.save(tmp_path / "pairs" / "disparity" / f"{name}.npy", s.disparity)
+        gts[name] = (s.left, s.right, s.disparity)
+    out = tmp_path / "folder.json"
+    assert main(["eval", "--task", "stereo", "--method", "sgbm", "--dataset", f"folder:{tmp_path / 'pairs'}",
+                 "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    for row in result["samples"]:
+        left, right, gt = gts[row["name"]]
+        pred = sgbm_disparity(left, right, SGBMConfig(num_disparities=16))
+        assert row["epe"] == pytest.approx(float(np.abs(pred - gt).mean()), rel=1e-6)
+        assert row["noc_epe"] is None and row["noc_d1"] is None      # a folder's GT has no occlusion mask
+    assert result["mean"]["noc_epe"] is None and result["epe"] > 0
+
+
 def test_stereo_eval_errors_are_one_line(run, tmp_path, capsys):
     no_default = one_error_line(capsys, ["eval", "--task", "stereo", "--dataset", "synthetic"])
     assert "no default stereo weights ship with coteach yet" in no_default and "--method sgbm" in no_default
@@ -209,7 +231,7 @@ def test_infer_with_a_method_on_a_folder_of_pairs(tmp_path, capsys):
         want = sgbm_disparity(s.left, s.right, SGBMConfig(num_disparities=16))
         np.testing.assert_array_equal(raw, np.where(want > 0, np.clip(np.round(want * 256), 1, 65535), 0))
         assert read_image(out / f"{name}_color.png").shape == (48, 96, 3)
-    assert (out / "pairs_flow.mp4").stat().st_size > 0
+    assert (out / "pairs_disparity.mp4").stat().st_size > 0
 
 
 def test_infer_example_runs_on_a_sample_pair(tmp_path, capsys):
