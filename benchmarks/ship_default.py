@@ -1,12 +1,14 @@
 """Ship one network of a flow run as the default weights (coteach/flow/default_model.py).
 
     .venv/bin/python benchmarks/ship_default.py RUN [--out coteach/flow/default_weights] [--val-samples 64]
-                                                [--every-checkpoint]
+                                                [--every-checkpoint] [--against-default]
 
 Every network of RUN's latest checkpoint (with ``--every-checkpoint``: of every committed checkpoint) is
 scored on RUN's own held-out synthetic validation set (never on the real benchmarks it will be reported
 on); the one with the lowest AEPE is written to ``--out`` with the run's resolved config and a
-recipe.json (the command that trained it, the selection, every score).
+recipe.json (the command that trained it, the selection, every score). With ``--against-default`` the
+weights shipped now are scored on the same pairs too, and stay unless a network of RUN beats them
+(scores of two runs' own validation sets are not comparable: each run draws its pairs from its seed).
 """
 from __future__ import annotations
 
@@ -34,6 +36,8 @@ def main(argv=None) -> int:
     p.add_argument("--command", help="the command that trained RUN (for recipe.json)")
     p.add_argument("--every-checkpoint", action="store_true",
                    help="choose among the networks of every committed checkpoint, not only the latest")
+    p.add_argument("--against-default", action="store_true",
+                   help="also score the weights shipped now on the same pairs; keep them unless RUN beats them")
     args = p.parse_args(argv)
     run = Path(args.run)
     cfg = run_config(run)
@@ -51,6 +55,14 @@ def main(argv=None) -> int:
             print(f"step {manifest.step} network {peer}: synthetic validation AEPE "
                   f"{scores[manifest.step, peer]:.3f}", flush=True)
     step, best = min(scores, key=scores.__getitem__)
+    replaced = None
+    if args.against_default:
+        shipped = shipped_score(samples)
+        print(f"the weights shipped now: synthetic validation AEPE {shipped:.3f} on the same pairs", flush=True)
+        if shipped <= scores[step, best]:
+            print(f"kept the shipped weights: no network of {run} beats them ({scores[step, best]:.3f} at best)")
+            return 0
+        replaced = {"sha256": shipped_sha256(), "validation_aepe_on_these_pairs": shipped}
     where = "every committed checkpoint" if args.every_checkpoint else "the latest checkpoint"
     recipe = {"command": args.command or f"coteach launch --config {run / 'config.yaml'}",
               "selected_by": f"lowest AEPE on the run's {args.val_samples} held-out synthetic validation pairs, "
@@ -59,11 +71,23 @@ def main(argv=None) -> int:
               "validation_aepe_by_step": {str(s): [scores[s, p] for q, p in sorted(scores) if q == s]
                                           for s in sorted({s for s, _ in scores})},
               "init_from": cfg.run.init_from,
+              **({"replaced": replaced} if replaced else {}),
               "shipped_by": shlex.join(["python", "benchmarks/ship_default.py", *(argv or sys.argv[1:])])}
     chosen = next(m for m in manifests if m.step == step)
     out = save_default(run, best, args.out, recipe, chosen)
     print(f"shipped network {best} of {run} step {step} to {out}: {json.dumps(recipe['validation_aepe'])}")
     return 0
+
+
+def shipped_score(samples: list) -> float:
+    """AEPE of the weights shipped in the package now on ``samples``."""
+    predict, _ = model_predictor(None, None)
+    return float(evaluate(samples, predict)[0]["all/epe"])
+
+
+def shipped_sha256() -> str | None:
+    recipe = DEFAULT_DIR / "recipe.json"
+    return json.loads(recipe.read_text(encoding="utf-8")).get("sha256") if recipe.is_file() else None
 
 
 if __name__ == "__main__":

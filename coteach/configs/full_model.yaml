@@ -54,3 +54,11 @@ stages:
       synthetic: {height: 192, width: 320, layers: 3, max_translation: 30.0, background_motion: 80.0,
                   motion_distribution: log, texture: images, texture_root: ../shared/data/frames,
                   grey_fraction: 0.33, seed: 3}
+  - name: polish
+    runtime: {checkpoint_every: 50}
+    schedule: {epochs: 6, epoch_size: 100, lr: 0.00006, lr_decay: 0.9, lambda2_max: 0.15,
+               lambda2_start: 0.0, lambda2_ramp: 0.1}
+    data:
+      synthetic: {height: 192, width: 320, layers: 3, max_translation: 30.0, background_motion: 80.0,
+                  motion_distribution: log, texture: images, texture_root: ../shared/data/frames,
+                  grey_fraction: 0.33, seed: 4}

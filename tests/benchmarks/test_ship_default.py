@@ -21,14 +21,20 @@ from coteach.flow.default_model import load_default  # noqa: E402
 from coteach.runtime.checkpoint import Manifest, step_dir  # noqa: E402
 
 
-@pytest.mark.timeout(900)
-def test_every_checkpoint_ships_the_best_network_of_any_step(tmp_path, monkeypatch):
-    run = tmp_path / "run"
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> Path:
+    """A tiny flow run with a checkpoint at each of its 3 steps."""
+    run = tmp_path_factory.mktemp("ship") / "run"
     sets = [a for s in [*TINY, "runtime.checkpoint_every=1"] for a in ("--set", s)]
     p = subprocess.run([sys.executable, "-m", "launcher.cli", "launch", "--config", "configs/accuracy.yaml",
                         "--runtime", "local", "--steps", "3", "--run-dir", str(run), "--no-live", *sets],
                        cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    return run
+
+
+@pytest.mark.timeout(900)
+def test_every_checkpoint_ships_the_best_network_of_any_step(run, tmp_path, monkeypatch):
 
     # the real scores, then the same with the scorer made to prefer network 1 of step 1 (not the latest)
     real = tmp_path / "real"
@@ -50,3 +56,29 @@ def test_every_checkpoint_ships_the_best_network_of_any_step(tmp_path, monkeypat
     chosen, latest = network(1, 1), network(3, 1)
     assert all(torch.equal(shipped[k], chosen[k].float()) for k in chosen)
     assert not all(torch.equal(shipped[k], latest[k].float()) for k in latest)
+
+
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize("shipped", [0.1, 99.0])
+def test_against_default_keeps_the_shipped_weights_unless_beaten_on_the_same_pairs(run, tmp_path, monkeypatch, shipped):
+    seen = []
+    monkeypatch.setattr(ship_default, "evaluate", lambda samples, predict: ({"all/epe": 5.0}, None))
+    monkeypatch.setattr(ship_default, "shipped_score", lambda samples: seen.append(len(samples)) or shipped)
+    folder = tmp_path / "weights"
+    assert ship_default.main([str(run), "--out", str(folder), "--val-samples", "2", "--against-default"]) == 0
+    assert seen == [2]  # scored on the run's own validation pairs
+    if shipped < 5.0:
+        assert not folder.exists()  # nothing written: the shipped weights stay
+    else:
+        recipe = json.loads((folder / "recipe.json").read_text())
+        assert recipe["replaced"]["validation_aepe_on_these_pairs"] == 99.0
+        assert recipe["replaced"]["sha256"] == ship_default.shipped_sha256()
+
+
+def test_the_shipped_weights_score_like_any_network(run):
+    """shipped_score runs the package's default weights through the same metric."""
+    from launcher.evaluate import open_samples
+    from coteach.flow.trained import run_config
+
+    _, samples = open_samples("synthetic", run_config(run).task_config.data, 1)
+    assert 0.0 < ship_default.shipped_score(samples) < 1e3
