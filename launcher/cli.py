@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="allow runtime.bind on a non-loopback address without CURVE (a trusted network only)")
     launch.add_argument("--tensorboard", action="store_true",
                         help="also log every scalar to RUN/tensorboard (needs the tensorboard package)")
-    launch.set_defaults(func=_lazy("launcher.launch", "launch"))
+    launch.set_defaults(func=_lazy("launcher.stages", "launch_command"))
 
     worker = sub.add_parser("worker", help="run one peer that joins a coordinator",
                             description="Run one peer process that joins a coordinator (any host).")

@@ -283,25 +283,10 @@ def finish_run(view: RunView, result: RunResult, run_dir: Path, resume_cmd: str,
 
 
 def launch(args: argparse.Namespace) -> int:
-    if getattr(args, "tensorboard", False):
-        from launcher.tensorboard import require_tensorboard
-
-        require_tensorboard()  # before a run folder is made
-    if _staged(args):
-        from launcher.stages import launch_stages
-
-        return launch_stages(args)
+    """One run (a plain config, or the resume of one); ``coteach launch`` comes here through
+    :func:`launcher.stages.launch_command`, which runs a staged recipe itself."""
     cfg, run_dir, resume, info, telemetry, task = open_run_with_telemetry(args)
     return train_run(args, cfg, task, run_dir, info, resume, telemetry, f"coteach launch --resume {run_dir}")
-
-
-def _staged(args: argparse.Namespace) -> bool:
-    from coteach.config import is_staged
-    from launcher.stages import STAGES_FILE
-
-    if args.resume:
-        return (Path(args.resume) / STAGES_FILE).is_file()
-    return bool(args.config) and is_staged(args.config)
 
 
 def train_run(args: argparse.Namespace, cfg: Config, task, run_dir: Path, info: RunInfo, resume: bool,

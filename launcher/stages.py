@@ -19,13 +19,31 @@ import argparse
 import json
 from pathlib import Path
 
-from coteach.config import load_config, load_stages
+from coteach.config import is_staged, load_config, load_stages
 from coteach.data.base import DatasetError
 from coteach.runtime.checkpoint import CheckpointError, atomic_write, read_latest
 from coteach.runtime.run_dir import RunDirError, create_run_dir, default_run_dir, open_run_dir
-from launcher.launch import command_line_overrides, resume_config, train_run
+from launcher.launch import command_line_overrides, launch, resume_config, train_run
 
 STAGES_FILE = "stages.json"
+
+
+def launch_command(args: argparse.Namespace) -> int:
+    """``coteach launch``: a staged recipe (or the resume of one) runs its stages in turn
+    (:func:`launch_stages`); anything else is one run (:func:`launcher.launch.launch`)."""
+    if getattr(args, "tensorboard", False):
+        from launcher.tensorboard import require_tensorboard
+
+        require_tensorboard()  # before a run folder is made
+    if _is_staged(args):
+        return launch_stages(args)
+    return launch(args)
+
+
+def _is_staged(args: argparse.Namespace) -> bool:
+    if args.resume:
+        return (Path(args.resume) / STAGES_FILE).is_file()
+    return bool(args.config) and is_staged(args.config)
 
 
 def _steps_done(stage_dir: Path) -> int:

@@ -20,7 +20,7 @@ from typing import Any
 import torch
 
 from coteach.runtime.checkpoint import CheckpointError, Manifest, load_state, read_latest, save_state
-from coteach.flow.trained import TrainedFlow, build_model, run_config
+from coteach.flow.trained_network import TrainedFlow, build_model, run_config
 
 DEFAULT_DIR = Path(__file__).resolve().parent / "default_weights"
 
