@@ -53,17 +53,17 @@ def load_default(device: str = "cpu", folder: Path = DEFAULT_DIR) -> TrainedFlow
 
 
 def save_default(run_dir: str | Path, peer: int, target: str | Path, recipe: dict[str, Any],
-                 manifest: Manifest | None = None) -> Path:
+                 manifest: Manifest | None = None, weights: dict[str, Any] | None = None) -> Path:
     """Write network ``peer`` of ``manifest`` (default: the latest checkpoint of ``run_dir``) to ``target``
-    as default weights.
+    as default weights; ``weights``: a state dict to write instead of the checkpoint's (e.g. an average).
 
     The weights are stored as float32 model weights only (no optimiser state).
     """
     run_dir, target = Path(run_dir), Path(target)
     manifest = manifest or read_latest(run_dir)
-    state = manifest.load_peer(run_dir, peer)
+    model = weights if weights is not None else manifest.load_peer(run_dir, peer)["model"]
     target.mkdir(parents=True, exist_ok=True)
-    sha = save_state(target / "weights.pt", {"model": state["model"]})
+    sha = save_state(target / "weights.pt", {"model": model})
     shutil.copyfile(run_dir / "config.yaml", target / "config.yaml")
     full = {**recipe, "run_id": manifest.run_id, "step": manifest.step, "peer": peer, "sha256": sha}
     (target / "recipe.json").write_text(json.dumps(full, indent=2) + "\n", encoding="utf-8")

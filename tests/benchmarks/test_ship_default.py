@@ -82,3 +82,23 @@ def test_the_shipped_weights_score_like_any_network(run):
 
     _, samples = open_samples("synthetic", run_config(run).task_config.data, 1)
     assert 0.0 < ship_default.shipped_score(samples) < 1e3
+
+
+@pytest.mark.timeout(900)
+def test_average_ships_the_mean_of_the_last_checkpoints_when_it_scores_best(run, tmp_path, monkeypatch):
+    scores = iter([9.0, 9.0, 0.5, 0.7])  # latest step's networks 0, 1, then the averaged networks 0, 1
+    monkeypatch.setattr(ship_default, "evaluate", lambda samples, predict: ({"all/epe": next(scores)}, None))
+    folder = tmp_path / "weights"
+    assert ship_default.main([str(run), "--out", str(folder), "--val-samples", "2", "--average", "2"]) == 0
+    recipe = json.loads((folder / "recipe.json").read_text())
+    assert recipe["averaged_steps"] == [2, 3] and (recipe["step"], recipe["peer"]) == (3, 0)
+    assert recipe["validation_aepe"] == [0.5, 0.7] and "mean of network 0" in recipe["weights"]
+
+    def network(step: int) -> dict:
+        path = step_dir(run, step) / "manifest.json"
+        return Manifest.from_json(path.read_text(), str(path)).load_peer(run, 0)["model"]
+
+    shipped, two, three = load_default(folder=folder).model.state_dict(), network(2), network(3)
+    assert all(torch.allclose(shipped[k], (two[k].double() + three[k].double()).div(2).float(), atol=1e-6)
+               for k in two if two[k].is_floating_point())
+    assert not all(torch.equal(shipped[k], three[k].float()) for k in three if three[k].is_floating_point())
