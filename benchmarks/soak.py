@@ -86,8 +86,8 @@ class _Watch:
             def on_step(obs, plan, records):
                 self.times.append(time.perf_counter())
 
-            def on_event(obs, text):
-                m = re.match(r"coordinator at (tcp://\S+)", text)
+            def on_event(obs, event):
+                m = re.match(r"coordinator at (tcp://\S+)", event.text)
                 if m and seconds is not None and self.attacker is None:
                     self.attacker = subprocess.Popen(
                         [sys.executable, __file__, "--attack", m.group(1), "--seconds", str(seconds)],

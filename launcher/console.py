@@ -5,7 +5,8 @@ Two parts, so that a local run and a run watched over telemetry look the same:
 - :class:`ConsoleState`, a :class:`~coteach.runtime.local.RunObserver` that only records: the run's
   header (folder, task, config, runtime, topology), the progress, the schedule values of the current
   step, one row per peer (status, pid, core, the last step record) and the event log. ``coteach
-  monitor`` fills the same state from telemetry messages (launcher/telemetry.py).
+  monitor`` fills the same state from telemetry messages (launcher/telemetry.py). The peer table
+  follows the event records' kind, peer and fields (coteach/runtime/events.py), never their text.
 - :func:`render` draws a state; :class:`LiveConsole` keeps it on screen with ``rich.live.Live``
   (redrawn a few times a second from its own thread, so the clock and the ETA move during long steps).
 
@@ -33,6 +34,7 @@ from rich.progress_bar import ProgressBar
 from rich.table import Table
 from rich.text import Text
 
+from coteach.runtime.events import EventKind, RunEvent
 from coteach.runtime.local import RunObserver
 from coteach.runtime.schedule import StepPlan
 from coteach.tasks import scalars_of
@@ -117,10 +119,16 @@ class PeerRow:
 
 @dataclass
 class Event:
+    """An entry of the event log: a record with when it happened and its sentence (cleaned)."""
+
     seq: int  # in the order of the process that had it first (``remote``: the run's, over telemetry)
     time: float  # unix time
-    text: str
+    record: RunEvent
     remote: bool = False
+    text: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.text = clean(self.record.text)
 
     @property
     def key(self) -> tuple[bool, int]:
@@ -180,8 +188,8 @@ class ConsoleState(RunObserver):
         self.step(
             {"step": plan.step, "epoch": plan.epoch, "R": plan.R, "lambda2": plan.lambda2, "lr": plan.lr}, records)
 
-    def on_event(self, text: str) -> None:
-        self.event(text)
+    def on_event(self, event: RunEvent) -> None:
+        self.event(event)
 
     # -- updates (also from telemetry) -----------------------------------------------------------
     def step(self, plan: dict[str, Any], records: Iterable[dict], rejected: dict[str, int] | None = None) -> None:
@@ -203,44 +211,46 @@ class ConsoleState(RunObserver):
             self._rate.append((now, self.steps_done))
             self._refresh_cores()
 
-    def event(self, text: str, when: float | None = None, seq: int | None = None) -> Event | None:
+    def event(self, record: RunEvent, when: float | None = None, seq: int | None = None) -> Event | None:
         """Add an event. ``seq`` is the sender's number of a telemetry event: one already seen is
         ignored (returns None); events of this process are numbered here."""
-        text = clean(text)
         with self.lock:
             if seq is None:
                 self.event_seq += 1
-                ev = Event(self.event_seq, time.time() if when is None else when, text)
+                ev = Event(self.event_seq, time.time() if when is None else when, record)
             elif seq in self._seen:
                 return None
             else:
                 self._seen.add(seq)
                 if len(self._seen) > 4 * (self.events.maxlen or 200):
                     self._seen = {e.seq for e in self.events if e.remote}
-                ev = Event(seq, time.time() if when is None else when, text, remote=True)
+                ev = Event(seq, time.time() if when is None else when, record, remote=True)
             if self.events and ev.time < self.events[-1].time:  # replayed to a monitor that attached late
                 self.events = collections.deque(sorted([*self.events, ev], key=lambda e: e.time),
                                                 maxlen=self.events.maxlen)
             else:
                 self.events.append(ev)
-            self._parse_event(text)
+            self._follow(record)
             return ev
 
-    def _parse_event(self, text: str) -> None:
-        if m := re.match(r"fault: peer (\d+)", text):
-            self._row(int(m.group(1))).status = "fault"
-        elif text.startswith("restart "):
+    def _follow(self, e: RunEvent) -> None:
+        """The run's and the peers' status after event ``e`` (its kind, peer and fields)."""
+        kind = e.kind
+        if kind is EventKind.FAULT:
+            self._row(e.peer).status = "fault"
+        elif kind is EventKind.RESTART:
             self.status = "restarting"
+            self.incarnation = e.fields["incarnation"]
             for row in self.peers.values():
                 row.status = "restarting" if row.status != "fault" else "fault"
-        elif m := re.match(r"peer (\d+) joined \(pid (\d+) on (.+)\)$", text):
-            row = self._row(int(m.group(1)))
-            row.status, row.pid, row.host = "joined", int(m.group(2)), m.group(3)
-        elif m := re.match(r"rejected a message from peer (\d+)", text):
-            self._row(int(m.group(1))).rejected += 1
-        elif text.startswith("interrupted"):
+        elif kind is EventKind.PEER_JOINED:
+            row = self._row(e.peer)
+            row.status, row.pid, row.host = "joined", e.fields["pid"], clean(e.fields["host"], 255)
+        elif kind is EventKind.MESSAGE_REJECTED:
+            self._row(e.peer).rejected += 1
+        elif kind in (EventKind.INTERRUPTED, EventKind.INTERRUPTED_JOINING):
             self.status = "stopping"
-        elif text.startswith("peers restored") or text.startswith("resumed from"):
+        elif kind in (EventKind.PEERS_RESTORED, EventKind.RESUMED):
             for row in self.peers.values():
                 row.status = "restored" if row.status in ("joined", "starting", "restarting") else row.status
 
@@ -425,7 +435,8 @@ class LiveConsole(RunObserver):
         self.live.stop()
 
     def _warning(self, message, category, filename, lineno, file=None, line=None) -> None:
-        self.state.event(f"warning: {category.__name__}: {message} ({os.path.basename(filename)}:{lineno})")
+        self.state.event(RunEvent.of(EventKind.WARNING, category=category.__name__, message=str(message),
+                                     where=f"{os.path.basename(filename)}:{lineno}"))
 
     def _refresh(self) -> None:
         if self.live.is_started:
@@ -441,7 +452,7 @@ class LiveConsole(RunObserver):
     def on_step(self, plan: StepPlan, records: Sequence[dict]) -> None:
         self._refresh()
 
-    def on_event(self, text: str) -> None:
+    def on_event(self, event: RunEvent) -> None:
         self._refresh()
 
 
@@ -463,6 +474,6 @@ class Fanout(RunObserver):
         for o in self.observers:
             o.on_step(plan, records)
 
-    def on_event(self, text: str) -> None:
+    def on_event(self, event: RunEvent) -> None:
         for o in self.observers:
-            o.on_event(text)
+            o.on_event(event)

@@ -17,6 +17,7 @@ from zmq.utils.monitor import recv_monitor_message
 from coteach.config import Config
 from coteach.runtime.config import ConfigError
 from coteach.runtime.coordinator import Coordinator, RunFailed
+from coteach.runtime.events import EventKind, RunEvent
 from coteach.runtime.local import RunObserver, RunResult
 from coteach.runtime.run_dir import RunInfo
 from coteach.runtime.sockets import connect_address, free_tcp_port, is_loopback, private_ipc_dir
@@ -146,14 +147,15 @@ def launch_distributed(cfg: Config, task: Task, run_dir: Path, info: RunInfo, *,
                 rt.peers, lambda r: worker_command(connect, r, run_dir.resolve(), cfg.task, cfg),
                 log_dir=str(run_dir / "logs"))
             coordinator.supervisor = supervisor
-            observer.on_event(f"coordinator at {coordinator.endpoint} ({security}); starting {rt.peers} "
-                              f"peers (logs in {run_dir / 'logs'})")
+            observer.on_event(RunEvent.of(EventKind.COORDINATOR_STARTED, endpoint=coordinator.endpoint,
+                                          security=security, peers=rt.peers, logs=str(run_dir / "logs")))
             supervisor.start()
         else:
             keys = " --keys KEYS_DIR --rank RANK" if rt.curve else " --rank RANK"
-            observer.on_event(f"coordinator listening at {coordinator.endpoint} ({security}); waiting "
-                              f"{rt.join_timeout_s:.0f} s for {rt.peers} peers: on each host run "
-                              f"`coteach worker --connect {_public(coordinator.endpoint)} --task {cfg.task}{keys}`")
+            observer.on_event(RunEvent.of(
+                EventKind.COORDINATOR_WAITING, endpoint=coordinator.endpoint, security=security, peers=rt.peers,
+                join_timeout_s=rt.join_timeout_s,
+                command=f"coteach worker --connect {_public(coordinator.endpoint)} --task {cfg.task}{keys}"))
         return coordinator.train(steps=steps, resume=resume)
     finally:
         if supervisor is not None:

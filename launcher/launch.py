@@ -17,6 +17,7 @@ from typing import Any, Callable, Sequence
 from coteach.config import PLACEMENT_KEYS, Config, computation_changes, flat_items, load_config
 from coteach.runtime.config import ConfigError, read_yaml
 from coteach.runtime.coordinator import RunFailed
+from coteach.runtime.events import RunEvent
 from coteach.runtime.local import LocalRuntime, RunObserver, RunResult
 from coteach.runtime.run_dir import RunInfo, create_run_dir, default_run_dir, open_run_dir
 from coteach.runtime.schedule import StepPlan
@@ -24,7 +25,8 @@ from coteach.tasks import scalars_of
 
 
 class PlainLog(RunObserver):
-    """One line per step (or every ``every`` steps) on stdout; used with --no-live or without a tty."""
+    """One line per step (or every ``every`` steps) on stdout, and ``[event] <sentence>`` per event (the
+    record's text); used with --no-live or without a tty."""
 
     def __init__(self, every: int = 1, stream=None, task: str | None = None):
         self.every = max(1, every)
@@ -52,8 +54,8 @@ class PlainLog(RunObserver):
         print(f"step {plan.step + 1}/{last} epoch {plan.epoch} R={plan.R:.3f} "
               f"lambda2={plan.lambda2:.3f} lr={plan.lr:.2e} {losses}", file=self.stream, flush=True)
 
-    def on_event(self, text: str) -> None:
-        print(f"[event] {text}", file=self.stream, flush=True)
+    def on_event(self, event: RunEvent) -> None:
+        print(f"[event] {event.text}", file=self.stream, flush=True)
 
 
 def loss_parts(task: str | None) -> list[tuple[str, str]]:

@@ -2,10 +2,12 @@
 
 A SUB socket on the run's telemetry (``runtime.telemetry_bind``, see launcher/telemetry.py). It only
 listens: attaching, detaching (Ctrl-C) or a slow monitor never disturbs the run. Every message is
-checked (``MAXMSGSIZE`` on the socket, then :func:`launcher.telemetry.parse_message`); invalid ones
-are dropped and counted. The monitor follows one run: the first it hears of, or a newer one that
-announces itself on the same address. It exits when the run ends (printing the run's summary), on
-Ctrl-C, or after ``--timeout`` seconds without a valid message.
+checked (``MAXMSGSIZE`` on the socket, then :func:`launcher.telemetry.parse_message`: event records
+with exact keys, a known kind and its fields' types); invalid ones (an unknown event kind too) are
+dropped and counted. Events arrive as records (coteach/runtime/events.py) and are rendered here. The
+monitor follows one run: the first it hears of, or a newer one that announces itself on the same
+address. It exits when the run ends (printing the run's summary), on Ctrl-C, or after ``--timeout``
+seconds without a valid message.
 """
 from __future__ import annotations
 
@@ -17,6 +19,7 @@ from contextlib import nullcontext
 import zmq
 
 from coteach.runtime.config import ConfigError
+from coteach.runtime.events import EventKind, RunEvent
 from coteach.runtime.schedule import StepPlan
 from launcher.console import ConsoleState, LiveConsole
 from launcher.launch import PlainLog
@@ -48,7 +51,7 @@ class _Plain:
         with s.lock:
             events = [e for e in s.events if e.key not in self.printed]
         for e in events:
-            self.log.on_event(e.text)
+            self.log.on_event(e.record)
             self.printed.add(e.key)
         if msg["type"] == "step":
             task = s.header.get("task")
@@ -89,7 +92,7 @@ def monitor(args: argparse.Namespace) -> int:
         with (LiveConsole(state) if live else nullcontext()):
             while end is None:
                 if args.timeout is not None and time.monotonic() - last_valid > args.timeout:
-                    state.event(f"no valid telemetry for {args.timeout:g} s; giving up")
+                    state.event(RunEvent.of(EventKind.TELEMETRY_SILENT, seconds=args.timeout))
                     status = 1
                     break
                 if not sock.poll(200):
@@ -105,7 +108,7 @@ def monitor(args: argparse.Namespace) -> int:
                     if msg is None:
                         dropped += 1
                         if dropped in (1, 10, 100) or dropped % 1000 == 0:
-                            state.event(f"dropped {dropped} invalid telemetry message(s)")
+                            state.event(RunEvent.of(EventKind.TELEMETRY_DROPPED, count=dropped))
                         continue
                     if run_id is None or (msg["type"] == "run" and msg["run_id"] != run_id):
                         if run_id is not None:  # another run now publishes on this address

@@ -1,22 +1,29 @@
 """Telemetry: what ``coteach launch`` publishes on ``runtime.telemetry_bind`` and ``coteach monitor`` reads.
 
 A ZeroMQ PUB socket; every message is two frames ``[b"telemetry", JSON object]`` of at most
-:data:`MAX_BYTES`. Subscribers attach and detach at any time without the run noticing (a PUB socket
-never waits for them: a slow one loses messages, see ``SNDHWM``). Message types:
+:data:`MAX_BYTES` (JSON only, nothing is ever pickled). Subscribers attach and detach at any time
+without the run noticing (a PUB socket never waits for them: a slow one loses messages, see ``SNDHWM``).
+
+Format version :data:`VERSION` (2): every message carries ``"v": 2``; a message without it (version 1,
+whose events were sentences: ``text``) or with another is dropped. Message types:
 
 - step (the Coordinator's own message, no ``type``; ``"type": "step"`` when the launcher sends it for
   the local runtime): ``run_id, step, records`` (one metrics record per peer, see
   coteach/runtime/metrics.py) and, from the Coordinator, ``wall_s, relay_s, incarnation, rejected``;
 - ``"type": "run"``, every 2 s and at every change of membership: ``run_id``, ``header`` (run folder,
   task, config, runtime, topology, peers, epochs, epoch_size), ``first_step, last_step, steps_done,
-  status, elapsed_s``, ``peers`` (rank, status, pid, host, device, core) and the last events, so a
-  monitor that attaches late shows the whole console at once;
-- ``"type": "event"``: ``run_id, seq, time, text`` (checkpoints, restarts, rejected messages, warnings);
+  status, elapsed_s``, ``peers`` (rank, status, pid, host, device, core) and the last events
+  (``[seq, time, record]``), so a monitor that attaches late shows the whole console at once;
+- ``"type": "event"``: exactly ``type, v, run_id, seq, time, event``; ``event`` is the record
+  ``{"kind", "peer", "step", "fields"}`` of coteach/runtime/events.py (``RunEvent.to_dict``: checkpoints,
+  faults, restarts, joins, rejected messages, warnings), rendered to its sentence by the monitor;
 - ``"type": "end"``: ``run_id, status`` (done, interrupted, failed) and ``summary`` (the lines
   ``coteach launch`` prints at the end).
 
 :func:`parse_message` checks every received message against these shapes (sizes, key sets, types,
-ranges) and returns a cleaned copy, or None for anything else; the monitor drops those.
+ranges; an event record by ``coteach.runtime.events.from_dict``: exact keys, a known kind, its exact
+fields and types, bounded sizes) and returns a cleaned copy, or None for anything else (an unknown
+event kind included); the monitor drops and counts those.
 """
 from __future__ import annotations
 
@@ -30,6 +37,8 @@ from typing import Any, Sequence
 import zmq
 
 from coteach.runtime.config import ConfigError
+from coteach.runtime.coordinator import TELEMETRY_VERSION as VERSION
+from coteach.runtime.events import EventError, RunEvent, from_dict
 from coteach.runtime.local import RunObserver
 from coteach.runtime.schedule import StepPlan
 from coteach.runtime.sockets import telemetry_pub
@@ -97,7 +106,7 @@ class TelemetryPublisher(RunObserver):
     def _send(self, body: dict) -> None:
         if self.closed:
             return
-        data = json.dumps(body, allow_nan=False, default=str).encode()
+        data = json.dumps({**body, "v": VERSION}, allow_nan=False, default=str).encode()
         if len(data) > MAX_BYTES:
             return
         try:
@@ -112,7 +121,8 @@ class TelemetryPublisher(RunObserver):
         with self.state.lock:
             new = [e for e in self.state.events if e.seq > self._sent_seq]
         for e in new:
-            self._send({"type": "event", "run_id": self._run_id(), "seq": e.seq, "time": e.time, "text": e.text})
+            self._send({"type": "event", "run_id": self._run_id(), "seq": e.seq, "time": e.time,
+                        "event": e.record.to_dict()})
             self._sent_seq = e.seq
 
     def _run_id(self) -> str:
@@ -127,7 +137,7 @@ class TelemetryPublisher(RunObserver):
                     "first_step": s.first_step, "last_step": s.last_step, "steps_done": s.steps_done,
                     "status": s.status, "elapsed_s": s.elapsed(), "incarnation": s.incarnation,
                     "peers": s.peer_dicts(),
-                    "events": [[e.seq, e.time, e.text] for e in list(s.events)[-EVENTS_REPLAYED:]]}
+                    "events": [[e.seq, e.time, e.record.to_dict()] for e in list(s.events)[-EVENTS_REPLAYED:]]}
         self._info_at = time.monotonic()
         self._send(body)
 
@@ -163,7 +173,7 @@ class TelemetryPublisher(RunObserver):
         if time.monotonic() - self._info_at >= INFO_EVERY_S:
             self.publish_info()
 
-    def on_event(self, text: str) -> None:
+    def on_event(self, event: RunEvent) -> None:
         if self._mine():
             self._flush_events()
 
@@ -276,7 +286,7 @@ def _run(body: dict) -> dict[str, Any]:
         e = _list(e, 3)
         if len(e) != 3:
             raise _Bad
-        events.append((_int(e[0]), _num(e[1]), _str(e[2], 2000)))
+        events.append((_int(e[0]), _num(e[1]), _run_event(e[2])))
     return {"type": "run", "run_id": _str(body.get("run_id"), 64), "header": header,
             "first_step": _opt_int(body.get("first_step")), "last_step": _opt_int(body.get("last_step")),
             "steps_done": _opt_int(body.get("steps_done")), "status": _str(body.get("status", "running"), 32),
@@ -284,9 +294,36 @@ def _run(body: dict) -> dict[str, Any]:
             "peers": [_peer(p) for p in _list(body.get("peers", []), MAX_PEERS)], "events": events}
 
 
+def _cleaned(v: Any) -> Any:
+    if isinstance(v, str):
+        return clean(v, 4096)
+    if isinstance(v, dict):
+        return {clean(k, 64): _cleaned(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_cleaned(x) for x in v]
+    return v
+
+
+def _run_event(v: Any) -> RunEvent:
+    """An event record from the wire: checked (coteach.runtime.events.from_dict), a peer this monitor
+    can show, every text cleaned (one line, no control characters)."""
+    try:
+        record = from_dict(v)
+        if record.peer is not None and record.peer >= MAX_PEERS:
+            raise _Bad
+        return from_dict(_cleaned(record.to_dict()))
+    except EventError:  # an unknown kind (UnknownKind) too
+        raise _Bad from None
+
+
+_EVENT_KEYS = {"type", "v", "run_id", "seq", "time", "event"}
+
+
 def _event(body: dict) -> dict[str, Any]:
-    return {"type": "event", "run_id": _str(body.get("run_id"), 64), "seq": _int(body.get("seq")),
-            "time": _num(body.get("time")), "text": _str(body.get("text"), 2000)}
+    if set(body) != _EVENT_KEYS:
+        raise _Bad
+    return {"type": "event", "run_id": _str(body["run_id"], 64), "seq": _int(body["seq"]),
+            "time": _num(body["time"]), "event": _run_event(body["event"])}
 
 
 def _end(body: dict) -> dict[str, Any]:
@@ -311,6 +348,8 @@ def parse_message(frames: Sequence[bytes]) -> dict[str, Any] | None:
     try:
         body = json.loads(bytes(frames[1]).decode("utf-8"), parse_constant=_no_constants)
         if not isinstance(body, dict) or len(body) > 32:
+            return None
+        if type(body.get("v")) is not int or body["v"] != VERSION:
             return None
         kind = body.get("type", "step")  # the Coordinator's step messages have no type
         parser = _PARSERS.get(kind) if isinstance(kind, str) else None
@@ -338,14 +377,14 @@ def apply(state: ConsoleState, msg: dict[str, Any]) -> None:
                 state.on_peers(msg["peers"])
                 for p in msg["peers"]:
                     state.peers[p["rank"]].rejected = p["rejected"]
-            for seq, when, text in msg["events"]:
-                state.event(text, when=when, seq=seq)
+            for seq, when, record in msg["events"]:
+                state.event(record, when=when, seq=seq)
         elif kind == "step":
             plan = {k: msg["records"][0][k] for k in ("step", "epoch", "R", "lambda2", "lr")}
             if msg["incarnation"] is not None:
                 state.incarnation = msg["incarnation"]
             state.step(plan, msg["records"], msg.get("rejected"))
         elif kind == "event":
-            state.event(msg["text"], when=msg["time"], seq=msg["seq"])
+            state.event(msg["event"], when=msg["time"], seq=msg["seq"])
         elif kind == "end":
             state.finish(msg["status"])

@@ -4,6 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Sequence
 
+from coteach.runtime.events import RunEvent
 from coteach.runtime.local import RunObserver
 from coteach.runtime.schedule import StepPlan
 from launcher.errors import UsageError
@@ -38,8 +39,8 @@ class TensorBoardLog(RunObserver):
                 self.writer.add_scalar(f"peer{rec['peer']}/{key}", value, step)
         self.writer.flush()
 
-    def on_event(self, text: str) -> None:
-        self.writer.add_text("events", text)
+    def on_event(self, event: RunEvent) -> None:
+        self.writer.add_text("events", event.text)
 
     def close(self) -> None:
         self.writer.close()

@@ -42,6 +42,7 @@ from coteach.runtime import protocol
 from coteach.runtime.checkpoint import (CheckpointError, Manifest, PeerFile, commit_manifest, committed_step,
                                         read_latest, step_dir)
 from coteach.runtime.device import DeviceMismatch, refusal
+from coteach.runtime.events import EventKind, RunEvent
 from coteach.runtime.local import RunObserver, RunResult, check_manifest, resume_step
 from coteach.runtime.metrics import MetricsLog, nonfinite_names, reserved_names, step_record
 from coteach.runtime.run_config import RunConfig
@@ -52,6 +53,8 @@ from coteach.runtime.task import Task
 from coteach.runtime.topology import mean_maps, teachers
 
 
+#: The telemetry message format (``"v"`` of every message; launcher/telemetry.py documents it).
+TELEMETRY_VERSION = 2
 #: At most one REJECT per unknown routing id per this many seconds (or half the heartbeat interval, if
 #: shorter: a peer told to retry HELLOs again after one interval); the rest are dropped silently.
 REJECT_IVL_S = 1.0
@@ -186,8 +189,8 @@ class Coordinator:
                         self._stop_peers("the run failed to start")  # peers that did join exit now
                         raise
                     if not joined:  # Ctrl-C before every peer joined: an interrupted run, nothing to save
-                        self.observer.on_event(f"interrupted while waiting for peers to join ({len(self.slots)} "
-                                               f"of {self.n} had joined)")
+                        self.observer.on_event(RunEvent.of(EventKind.INTERRUPTED_JOINING, joined=len(self.slots),
+                                                           peers=self.n))
                         self._stop_peers("interrupted while peers were joining")
                         result.interrupted = True
                         result.checkpoint = self._committed_manifest()
@@ -200,7 +203,8 @@ class Coordinator:
                     self._stop_peers(protocol.STOP_FINISHED)
                     return result
                 except PeerFault as fault:
-                    self.observer.on_event(f"fault: {fault}")
+                    self.observer.on_event(RunEvent.of(EventKind.FAULT, peer=fault.rank, step=fault.step,
+                                                       cause=fault.cause))
                     if restarts >= self.run.runtime.max_restarts:
                         self._stop_peers(f"giving up: {fault}")
                         raise RunFailed(
@@ -217,9 +221,9 @@ class Coordinator:
                     log.close()
                     log = MetricsLog(self.run_dir, resume_step=resume_at)
                     result.steps_done = resume_at
-                    self.observer.on_event(
-                        f"restart {restarts}/{self.run.runtime.max_restarts}: incarnation {self.incarnation}, "
-                        f"continuing at step {resume_at}")
+                    self.observer.on_event(RunEvent.of(
+                        EventKind.RESTART, step=resume_at, restarts=restarts,
+                        max_restarts=self.run.runtime.max_restarts, incarnation=self.incarnation))
                     self._stop_peers(f"{protocol.STOP_RESTART} ({fault})")  # remote ones rejoin when restarted
                     self._forget_peers()
                     self.step_times.clear()
@@ -233,7 +237,8 @@ class Coordinator:
             result.wall_s = time.perf_counter() - t_run
             result.rejected = dict(self.rejected)
             if self.rejected:
-                self.observer.on_event(f"rejected messages: {dict(sorted(self.rejected.items()))}")
+                self.observer.on_event(RunEvent.of(EventKind.REJECTED_COUNTS,
+                                                   counts=dict(sorted(self.rejected.items()))))
 
     def close(self) -> None:
         # a short linger lets the last STOPs reach peers that are still connected
@@ -284,8 +289,8 @@ class Coordinator:
             self.rejected["hello"] += 1
             count = self.rejected["hello"]
             if count <= 5 or count % 1000 == 0:  # a flood of HELLOs must not flood the console
-                self.observer.on_event(f"rejected a peer from {msg.fields['host']}: {protocol.printable(reason, 300)}"
-                                       + (f" ({count} HELLOs rejected so far)" if count > 5 else ""))
+                self.observer.on_event(RunEvent.of(EventKind.PEER_REFUSED, host=msg.fields["host"],
+                                                   reason=protocol.printable(reason, 300), count=count))
             self._reject_stranger(rid, reason, retryable=False)
             return
         assert rank is not None
@@ -294,7 +299,7 @@ class Coordinator:
         self.slots[rank] = slot
         self.by_id[rid] = slot
         self._send(rid, protocol.welcome(rank, self.run_id, self.incarnation, self.config_text))
-        self.observer.on_event(f"peer {rank} joined (pid {slot.pid} on {slot.host})")
+        self.observer.on_event(RunEvent.of(EventKind.PEER_JOINED, peer=rank, pid=slot.pid, host=slot.host))
 
     def _join(self) -> bool:
         """Wait for every peer's HELLO; False if a stop was requested (Ctrl-C) before they all came."""
@@ -456,7 +461,8 @@ class Coordinator:
             return
         slot.bad += 1
         if slot.bad <= 3:
-            self.observer.on_event(f"rejected a message from peer {slot.rank} ({code}: {protocol.printable(text, 120)})")
+            self.observer.on_event(RunEvent.of(EventKind.MESSAGE_REJECTED, peer=slot.rank, code=code,
+                                               detail=protocol.printable(text, 120)))
         if slot.bad >= self.run.runtime.max_bad_messages:
             raise PeerFault(slot.rank, step, f"sent {slot.bad} invalid messages (last: {code})")
 
@@ -500,7 +506,7 @@ class Coordinator:
             for step in range(first, end):
                 if self._stop_requested:
                     result.interrupted = True
-                    self.observer.on_event(f"interrupted: checkpointing step {step}")
+                    self.observer.on_event(RunEvent.of(EventKind.INTERRUPTED, step=step))
                     return
                 t0 = time.perf_counter()
                 plan = plan_step(self.run.schedule, step)
@@ -554,8 +560,7 @@ class Coordinator:
             raise PeerFault(rank, step, f"reported losses named {clash}, the runtime's own record keys")
         bad = nonfinite_names(losses)
         if bad and rank not in self.nonfinite:
-            self.observer.on_event(f"peer {rank} reports non-finite {', '.join(bad)} at step {step} "
-                                   f"(diverged?); no checkpoint is committed while it does")
+            self.observer.on_event(RunEvent.of(EventKind.NONFINITE_LOSSES, peer=rank, step=step, names=list(bad)))
         if bad:
             self.nonfinite[rank] = bad
         else:
@@ -564,7 +569,7 @@ class Coordinator:
     def _publish(self, step: int, records: list[dict], wall: float, relay: float) -> None:
         if self.pub is None:
             return
-        body = {"run_id": self.run_id, "step": step, "wall_s": wall, "relay_s": relay,
+        body = {"v": TELEMETRY_VERSION, "run_id": self.run_id, "step": step, "wall_s": wall, "relay_s": relay,
                 "incarnation": self.incarnation, "rejected": dict(self.rejected), "records": records}
         try:
             self.pub.send_multipart([b"telemetry", json.dumps(body).encode()], flags=zmq.NOBLOCK)
@@ -582,8 +587,9 @@ class Coordinator:
         if done == step:
             return committed
         if self.nonfinite:
-            ranks = ", ".join(f"peer {r} ({', '.join(v)})" for r, v in sorted(self.nonfinite.items()))
-            self.observer.on_event(f"no checkpoint at step {step}: non-finite losses from {ranks}")
+            bad = sorted(self.nonfinite.items())
+            self.observer.on_event(RunEvent.of(EventKind.NO_CHECKPOINT, step=step, peers=[r for r, _ in bad],
+                                               losses=[list(v) for _, v in bad]))
             return committed
         rels = {r: f"checkpoints/step_{step:08d}/peer{r}.pt" for r in range(self.n)}
         for rank, slot in self.slots.items():
@@ -592,7 +598,7 @@ class Coordinator:
         files = [PeerFile(r, f"peer{r}.pt", acks[r].fields["sha256"]) for r in range(self.n)]
         manifest = Manifest(self.run_id, step, self.task.name, self.config_hash, self.run.runtime.topology, files)
         path = commit_manifest(self.run_dir, manifest)
-        self.observer.on_event(f"checkpoint at step {step}: {path.parent}")
+        self.observer.on_event(RunEvent.of(EventKind.CHECKPOINT, step=step, path=str(path.parent)))
         return path
 
     def _committed_manifest(self) -> Path | None:
@@ -610,7 +616,7 @@ class Coordinator:
             rel = f"checkpoints/step_{step:08d}/{entry.file}"
             self._send(slot.routing_id, protocol.restore(self.incarnation, step, rel, entry.sha256))
         self._collect(protocol.ACK, step, deadline_s=self._ack_deadline_s())
-        self.observer.on_event(f"peers restored from step {step}")
+        self.observer.on_event(RunEvent.of(EventKind.PEERS_RESTORED, step=step))
 
     def _hashes(self) -> list[str]:
         # manifests written before the coordinator recorded the computation's hash hold the text's

@@ -25,6 +25,7 @@ import torch
 from coteach.runtime.checkpoint import (CheckpointError, Manifest, PeerFile, commit_manifest, committed_step,
                                         read_latest, save_state, step_dir)
 from coteach.runtime.device import peer_device
+from coteach.runtime.events import EventKind, RunEvent
 from coteach.runtime.metrics import MetricsLog, nonfinite_names, step_record
 from coteach.runtime.run_config import RunConfig, peer_seed
 from coteach.runtime.sampler import StepSource
@@ -53,7 +54,8 @@ class RunObserver:
     def on_peers(self, peers: Sequence[dict]) -> None:
         """Who the peers are: dicts with rank, pid, host, device (after every join)."""
     def on_step(self, plan: StepPlan, records: Sequence[dict]) -> None: ...
-    def on_event(self, text: str) -> None: ...
+    def on_event(self, event: RunEvent) -> None:
+        """Something happened (coteach/runtime/events.py); ``event.text`` is its sentence."""
 
 
 def write_checkpoint(run_dir: Path, step: int, run_id: str, task: str, config_hash: str,
@@ -123,12 +125,11 @@ class LocalRuntime:
         if done == step:
             return committed
         if self.nonfinite:
-            self.observer.on_event(f"no checkpoint at step {step}: non-finite losses from peer(s) "
-                                   f"{sorted(self.nonfinite)}")
+            self.observer.on_event(RunEvent.of(EventKind.NO_CHECKPOINT, step=step, peers=sorted(self.nonfinite)))
             return committed
         path = write_checkpoint(self.run_dir, step, self.run_id, self.task.name, self.config_hash,
                                 self.run.runtime.topology, [p.state_dict() for p in self.peers])
-        self.observer.on_event(f"checkpoint at step {step}: {path.parent}")
+        self.observer.on_event(RunEvent.of(EventKind.CHECKPOINT, step=step, path=str(path.parent)))
         return path
 
     def restore(self) -> int:
@@ -138,7 +139,7 @@ class LocalRuntime:
                        str(self.run_dir))
         for rank, peer in enumerate(self.peers):
             peer.load_state_dict(manifest.load_peer(self.run_dir, rank))
-        self.observer.on_event(f"resumed from step {manifest.step}")
+        self.observer.on_event(RunEvent.of(EventKind.RESUMED, step=manifest.step))
         return manifest.step
 
     def train(self, steps: int | None = None, resume: bool = False) -> RunResult:
@@ -163,7 +164,7 @@ class LocalRuntime:
             for step in range(start, end):
                 if self._stop_requested:
                     result.interrupted = True
-                    self.observer.on_event(f"interrupted: checkpointing step {step}")
+                    self.observer.on_event(RunEvent.of(EventKind.INTERRUPTED, step=step))
                     break
                 plan = plan_step(self.run.schedule, step)
                 inputs = self.source.inputs(step)

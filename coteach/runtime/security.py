@@ -35,6 +35,7 @@ from zmq.auth.thread import ThreadAuthenticator
 from zmq.utils import z85
 
 from coteach.runtime.config import ConfigError
+from coteach.runtime.events import EventKind, RunEvent
 from coteach.runtime.sockets import ZAP_DOMAIN, CurveKeys
 
 COORDINATOR = "coordinator"
@@ -216,7 +217,7 @@ def load_allowlist(directory: str | os.PathLike) -> AllowList:
 class _Gate:
     """zmq.auth credentials provider: admits exactly the allow-listed keys."""
 
-    def __init__(self, allow: AllowList, on_deny: Callable[[str], None] | None):
+    def __init__(self, allow: AllowList, on_deny: Callable[[RunEvent], None] | None):
         self.allow = allow
         self.on_deny = on_deny
         self.denied = 0
@@ -226,20 +227,21 @@ class _Gate:
             return True
         self.denied += 1
         if self.denied <= 5:
-            text = f"refused a CURVE client whose key is not in the allow-list ({key[:8]!r}...)"
+            event = RunEvent.of(EventKind.CURVE_REFUSED, key=repr(key[:8]))
             if self.on_deny is not None:
-                self.on_deny(text)
+                self.on_deny(event)
             else:
-                _LOG.warning(text)
+                _LOG.warning(event.text)
         return False
 
 
 def start_authenticator(ctx: zmq.Context, allowlist: AllowList | Mapping[int, bytes | str],
-                        on_deny: Callable[[str], None] | None = None) -> ThreadAuthenticator:
+                        on_deny: Callable[[RunEvent], None] | None = None) -> ThreadAuthenticator:
     """Start a ZAP handler on ``ctx`` that admits only ``allowlist``'s keys (never CURVE_ALLOW_ANY).
 
     Start it before binding the CURVE server socket on ``ctx``; stop it (``.stop()``) before
-    terminating the context. The returned authenticator's ``gate.denied`` counts refusals.
+    terminating the context. The returned authenticator's ``gate.denied`` counts refusals; the first five
+    are reported to ``on_deny`` as CURVE_REFUSED events (else logged).
     """
     allow = allowlist if isinstance(allowlist, AllowList) else AllowList(allowlist)
     if not len(allow):

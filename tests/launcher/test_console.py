@@ -12,6 +12,7 @@ import pytest
 import zmq
 from rich.console import Console
 
+from coteach.runtime.events import EventKind, RunEvent
 from coteach.runtime.schedule import StepPlan
 from launcher.console import ConsoleState, cores_of, hostname, render
 from launcher.telemetry import MAX_BYTES, TOPIC, TelemetryPublisher, apply, parse_message
@@ -35,13 +36,14 @@ def text_of(state: ConsoleState, width: int = 170) -> str:
 
 def a_state() -> ConsoleState:
     state = ConsoleState(header=dict(HEADER))
-    state.on_event("coordinator at ipc:///tmp/x (no CURVE); starting 3 peers")
+    state.on_event(RunEvent.of(EventKind.COORDINATOR_STARTED, endpoint="ipc:///tmp/x", security="no CURVE", peers=3,
+                               logs="runs/demo-1/logs"))
     state.on_start(0, 200)
     state.on_peers([{"rank": r, "pid": os.getpid(), "host": hostname(), "device": "cpu", "incarnation": 0}
                     for r in range(3)])
     for step in range(5):
         state.on_step(StepPlan(step, 0, 0.84, 0.05, 3.2e-4), [record(step, r, 1.5 - 0.1 * r) for r in range(3)])
-    state.on_event("checkpoint at step 5: runs/demo-1/checkpoints/step_00000005")
+    state.on_event(RunEvent.of(EventKind.CHECKPOINT, step=5, path="runs/demo-1/checkpoints/step_00000005"))
     return state
 
 
@@ -64,14 +66,45 @@ def test_console_shows_the_run_a_row_per_peer_and_the_schedule():
 
 def test_console_statuses_follow_faults_and_untrusted_text_is_shown_literally():
     state = a_state()
-    state.on_event("fault: peer 1 at step 5: process exited with status -9")
-    state.on_event("restart 1/2: incarnation 1, continuing at step 5")
-    state.on_event("rejected a message from peer 2 ([bold]size[/bold]: \x1b[31mred\x07)")
+    state.on_event(RunEvent.of(EventKind.FAULT, peer=1, step=5, cause="process exited with status -9"))
+    state.on_event(RunEvent.of(EventKind.RESTART, step=5, restarts=1, max_restarts=2, incarnation=1))
+    state.on_event(RunEvent.of(EventKind.MESSAGE_REJECTED, peer=2, code="[bold]size[/bold]", detail="\x1b[31mred\x07"))
     text = text_of(state)
     rows = {line.split()[0]: line for line in text.splitlines() if line.split()[:1] in (["0"], ["1"], ["2"])}
     assert "fault" in rows["1"] and "restarting" in rows["0"] and "1 rejected" in rows["2"]
     assert "[bold]size[/bold]: ?[31mred?" in text  # markup not interpreted, control characters replaced
-    assert "status restarting" in text
+    assert "status restarting" in text and "incarnation 1" in text
+    assert "fault: peer 1 at step 5: process exited with status -9" in text
+
+
+def _statuses(state: ConsoleState) -> dict[int, tuple[str, int | None, str, int]]:
+    return {r.rank: (r.status, r.pid, r.host, r.rejected) for r in state.peers.values()}
+
+
+def test_the_peer_table_follows_the_records_not_their_text():
+    """joined -> running at the first step; a fault faults that peer; rejected messages are counted by
+    peer; a restore marks the peers restored until they step. Only kind, peer and fields are read."""
+    state = ConsoleState(header=dict(HEADER), read_cores=False)
+    state.on_start(0, 10)
+    for rank in range(2):
+        state.on_event(RunEvent.of(EventKind.PEER_JOINED, peer=rank, pid=100 + rank, host=f"node{rank}"))
+    assert _statuses(state) == {0: ("joined", 100, "node0", 0), 1: ("joined", 101, "node1", 0)}
+    state.on_event(RunEvent.of(EventKind.PEERS_RESTORED, step=3))
+    assert [r.status for r in state.peers.values()] == ["restored", "restored"]
+    state.on_step(StepPlan(3, 0, 1.0, 0.0, 1e-3), [record(3, r, 1.0) for r in range(2)])
+    assert [r.status for r in state.peers.values()] == ["running", "running"]
+    for _ in range(2):
+        state.on_event(RunEvent.of(EventKind.MESSAGE_REJECTED, peer=0, code="size", detail="too big"))
+    state.on_event(RunEvent.of(EventKind.FAULT, peer=1, step=4, cause="no heartbeat for 3.0 s"))
+    assert _statuses(state) == {0: ("running", 100, "node0", 2), 1: ("fault", 101, "node1", 0)}
+    state.on_event(RunEvent.of(EventKind.INTERRUPTED, step=4))
+    assert state.status == "stopping"
+    # events that concern no peer change no row; their sentences only go to the log
+    before = _statuses(state)
+    state.on_event(RunEvent.of(EventKind.REJECTED_COUNTS, counts={"size": 2}))
+    state.on_event(RunEvent.of(EventKind.CHECKPOINT, step=4, path="x"))
+    assert _statuses(state) == before
+    assert [e.text for e in state.events][-2:] == ["rejected messages: {'size': 2}", "checkpoint at step 4: x"]
 
 
 def test_console_without_a_step_yet():
@@ -85,7 +118,7 @@ def frames(body) -> list[bytes]:
     return [TOPIC, json.dumps(body).encode()]
 
 
-GOOD_STEP = {"run_id": "abc123", "step": 4, "wall_s": 0.5, "relay_s": 0.001, "incarnation": 0,
+GOOD_STEP = {"v": 2, "run_id": "abc123", "step": 4, "wall_s": 0.5, "relay_s": 0.001, "incarnation": 0,
              "rejected": {"stale": 2}, "records": [record(4, 0, 1.5), record(4, 1, 1.4)]}
 
 
@@ -110,27 +143,72 @@ GOOD_STEP = {"run_id": "abc123", "step": 4, "wall_s": 0.5, "relay_s": 0.001, "in
     frames({**GOOD_STEP, "records": [dict(record(4, 0, 1.0), loss=[1.0])]}),
     frames({**GOOD_STEP, "run_id": "x" * 65}),
     frames({**GOOD_STEP, "rejected": {"stale": -1}}),
-    frames({"type": "bogus", "run_id": "abc123"}),
-    frames({"type": "event", "run_id": "abc123", "seq": 1, "time": 0.0}),               # no text
-    frames({"type": "event", "run_id": "abc123", "seq": 1, "time": 0.0, "text": "x" * 3000}),
-    frames({"type": "end", "run_id": "abc123", "status": "exploded", "summary": []}),
-    frames({"type": "run", "run_id": "abc123", "header": {"peers": "three"}}),
-    frames({"type": "run", "run_id": "abc123", "header": {}, "peers": [{"rank": 99}]}),
-    frames({"type": "run", "run_id": "abc123", "header": {}, "events": [[1, 0.0]]}),
+    frames({k: v for k, v in GOOD_STEP.items() if k != "v"}),        # version 1 (no "v")
+    frames({**GOOD_STEP, "v": 3}),
+    frames({**GOOD_STEP, "v": True}),
+    frames({"v": 2, "type": "bogus", "run_id": "abc123"}),
+    frames({"v": 2, "type": "end", "run_id": "abc123", "status": "exploded", "summary": []}),
+    frames({"v": 2, "type": "run", "run_id": "abc123", "header": {"peers": "three"}}),
+    frames({"v": 2, "type": "run", "run_id": "abc123", "header": {}, "peers": [{"rank": 99}]}),
+    frames({"v": 2, "type": "run", "run_id": "abc123", "header": {}, "events": [[1, 0.0]]}),
+    frames({"v": 2, "type": "run", "run_id": "abc123", "header": {}, "events": [[1, 0.0, "checkpoint at step 5"]]}),
 ])
 def test_invalid_telemetry_is_dropped(bad):
     assert parse_message(bad) is None
 
 
+GOOD_EVENT = {"kind": "message_rejected", "peer": 1, "step": None, "fields": {"code": "size", "detail": "a\x1b[2Jb"}}
+
+
+def event_frames(event, **body) -> list[bytes]:
+    return frames({"v": 2, "type": "event", "run_id": "abc123", "seq": 3, "time": 1.0, "event": event, **body})
+
+
+def test_invalid_event_messages_are_dropped():
+    """An event message comes off a socket: exact keys, a known kind, its exact fields and types, bounded
+    sizes; anything else is dropped (None), never an exception."""
+    assert parse_message(event_frames(GOOD_EVENT)) is not None
+    f = GOOD_EVENT["fields"]
+    bad_events = [
+        None, "rejected a message from peer 1", [], {},
+        dict(GOOD_EVENT, kind="meteor_strike"),                           # an unknown kind
+        dict(GOOD_EVENT, kind=7), dict(GOOD_EVENT, kind=None),
+        {k: v for k, v in GOOD_EVENT.items() if k != "step"},             # a key missing
+        dict(GOOD_EVENT, extra=1),                                         # a key too many
+        dict(GOOD_EVENT, peer=None), dict(GOOD_EVENT, peer=True), dict(GOOD_EVENT, peer="1"),
+        dict(GOOD_EVENT, peer=-1), dict(GOOD_EVENT, peer=64),             # beyond the peers a monitor shows
+        dict(GOOD_EVENT, step=5),                                          # this kind has no step
+        dict(GOOD_EVENT, fields={"code": "size"}),                         # a field missing
+        dict(GOOD_EVENT, fields={**f, "more": "x"}),                       # an unknown field
+        dict(GOOD_EVENT, fields={**f, "code": 5}),                         # a field of the wrong type
+        dict(GOOD_EVENT, fields={**f, "detail": "x" * 5000}),              # too long
+        dict(GOOD_EVENT, fields=[["code", "size"]]),
+        {"kind": "checkpoint", "peer": None, "step": 1.5, "fields": {"path": "x"}},
+        {"kind": "no_checkpoint", "peer": None, "step": 4, "fields": {"peers": [0] * 65}},
+        {"kind": "nonfinite_losses", "peer": 0, "step": 4, "fields": {"names": ["x" * 65]}},
+        {"kind": "rejected_counts", "peer": None, "step": None, "fields": {"counts": {"size": -1}}},
+        {"kind": "telemetry_silent", "peer": None, "step": None, "fields": {"seconds": float("nan")}},
+    ]
+    for event in bad_events:
+        assert parse_message(event_frames(event)) is None, event
+    assert parse_message(event_frames(GOOD_EVENT, text="the old way")) is None  # a key too many
+    body = {"v": 2, "type": "event", "run_id": "abc123", "seq": 3, "time": 1.0}
+    assert parse_message(frames(body)) is None                               # no event
+    assert parse_message(frames({**body, "text": "checkpoint at step 5: x"})) is None  # version 1's text
+
+
 def test_valid_telemetry_is_cleaned_and_applied():
     msg = parse_message(frames(dict(GOOD_STEP, records=[dict(record(4, 0, 1.5), loss=None)])))
     assert msg is not None and msg["type"] == "step" and msg["records"][0]["loss"] is None
-    ev = parse_message(frames({"type": "event", "run_id": "abc123", "seq": 3, "time": 1.0, "text": "a\x1b[2Jb"}))
-    assert ev is not None and ev["text"] == "a?[2Jb"
+    ev = parse_message(event_frames(GOOD_EVENT))
+    assert ev is not None and ev["event"] == RunEvent.of(EventKind.MESSAGE_REJECTED, peer=1, code="size",
+                                                         detail="a?[2Jb")
     state = ConsoleState(read_cores=False)
     apply(state, msg)
     apply(state, ev)
-    assert state.steps_done == 5 and state.rejected == {"stale": 2} and state.events[-1].text == "a?[2Jb"
+    assert state.steps_done == 5 and state.rejected == {"stale": 2}
+    assert state.events[-1].text == "rejected a message from peer 1 (size: a?[2Jb)"
+    assert state.peers[1].rejected == 1  # the record, not its text, counts it
 
 
 def test_a_subscriber_rebuilds_the_same_console_from_a_publisher():
@@ -151,8 +229,9 @@ def test_a_subscriber_rebuilds_the_same_console_from_a_publisher():
             if sub.poll(100):
                 got.append(parse_message(sub.recv_multipart()))
         pub.on_step(StepPlan(5, 0, 0.84, 0.05, 3.2e-4), [record(5, r, 1.0 + r) for r in range(3)])
-        source.on_event("checkpoint at step 6: x")
-        pub.on_event("checkpoint at step 6: x")
+        checkpoint = RunEvent.of(EventKind.CHECKPOINT, step=6, path="x")
+        source.on_event(checkpoint)
+        pub.on_event(checkpoint)
         pub.publish_end("done", ["coteach: done after 6 steps"])
         while got[-1] is None or got[-1]["type"] != "end":
             assert sub.poll(5000), f"missing messages after {[m and m['type'] for m in got]}"
@@ -162,6 +241,7 @@ def test_a_subscriber_rebuilds_the_same_console_from_a_publisher():
         sub.close()
         ctx.term()
     assert None not in got
+    assert any(m["type"] == "event" and m["event"].kind is EventKind.CHECKPOINT for m in got)
     for m in got:
         apply(mirror, m)
     text = text_of(mirror)
@@ -184,19 +264,25 @@ def test_monitor_drops_bad_messages_and_ends_with_the_run(capsys):
     thread = threading.Thread(target=lambda: result.setdefault(
         "rc", main(["monitor", "--connect", f"tcp://127.0.0.1:{port}", "--timeout", "20"])), daemon=True)
     thread.start()
-    run = {"type": "run", "run_id": "abc123", "header": HEADER, "first_step": 0, "last_step": 10,
+    run = {"v": 2, "type": "run", "run_id": "abc123", "header": HEADER, "first_step": 0, "last_step": 10,
            "steps_done": 0, "status": "running", "elapsed_s": 1.0, "incarnation": 0,
            "peers": [{"rank": 0, "status": "running", "pid": 1, "host": "h", "device": "cpu", "core": "3"}],
-           "events": [[1, 0.0, "coordinator at somewhere"]]}
+           "events": [[1, 0.0, {"kind": "coordinator_started", "peer": None, "step": None,
+                                "fields": {"endpoint": "somewhere", "security": "no CURVE", "peers": 1,
+                                           "logs": "logs"}}]]}
+    unknown = {"kind": "meteor_strike", "peer": None, "step": None, "fields": {"text": "SHOULD NOT SHOW"}}
+    known = dict(GOOD_EVENT, fields={"code": "size", "detail": "should show"})
     try:
         deadline = time.monotonic() + 20
         while thread.is_alive():
             assert time.monotonic() < deadline, "monitor did not end"
             pub.send_multipart([TOPIC, b"{garbage"])
             pub.send_multipart(frames(run))
-            pub.send_multipart(frames({"run_id": "other", "step": 0, "records": [record(0, 0, 9.0)]}))
+            pub.send_multipart(event_frames(unknown, seq=2))  # a kind this monitor does not know: dropped
+            pub.send_multipart(event_frames(known, seq=3))
+            pub.send_multipart(frames({"v": 2, "run_id": "other", "step": 0, "records": [record(0, 0, 9.0)]}))
             pub.send_multipart(frames(dict(GOOD_STEP, step=0, records=[record(0, 0, 0.75)])))
-            pub.send_multipart(frames({"type": "end", "run_id": "abc123", "status": "done",
+            pub.send_multipart(frames({"v": 2, "type": "end", "run_id": "abc123", "status": "done",
                                        "summary": ["coteach: done after 1 steps in 1.0 s"]}))
             thread.join(0.2)
     finally:
@@ -205,7 +291,8 @@ def test_monitor_drops_bad_messages_and_ends_with_the_run(capsys):
     out = capsys.readouterr().out
     assert result["rc"] == 0
     assert "step 1/10" in out and "p0=0.7500" in out and "p0=9.0" not in out  # the other run is ignored
-    assert "dropped 1 invalid telemetry message" in out and "coordinator at somewhere" in out
+    assert "dropped 1 invalid telemetry message" in out and "[event] coordinator at somewhere (no CURVE)" in out
+    assert "[event] rejected a message from peer 1 (size: should show)" in out and "SHOULD NOT SHOW" not in out
     assert out.rstrip().endswith("coteach: done after 1 steps in 1.0 s")
 
 

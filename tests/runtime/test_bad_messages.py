@@ -1,7 +1,6 @@
 """Invalid, stale and hostile messages are rejected and counted; the run goes on unharmed."""
 from __future__ import annotations
 
-import re
 import threading
 import time
 from pathlib import Path
@@ -11,6 +10,7 @@ import numpy as np
 import zmq
 
 from coteach.runtime import protocol
+from coteach.runtime.events import EventKind
 from coteach.runtime.metrics import read_metrics
 from coteach.runtime.peer_process import PeerOptions, PeerProcess
 from launcher.worker import build_from_config_text
@@ -25,11 +25,10 @@ class Rogue(Recorder):
         self.replies: list[protocol.Message] = []
         self.thread: threading.Thread | None = None
 
-    def on_event(self, text):
-        super().on_event(text)
-        m = re.match(r"coordinator at (\S+)", text)
-        if m and self.thread is None:
-            self.thread = threading.Thread(target=self._attack, args=(m.group(1),), daemon=True)
+    def on_event(self, event):
+        super().on_event(event)
+        if event.kind is EventKind.COORDINATOR_STARTED and self.thread is None:
+            self.thread = threading.Thread(target=self._attack, args=(event.fields["endpoint"],), daemon=True)
             self.thread.start()
 
     def _attack(self, endpoint):

@@ -13,6 +13,7 @@ import pytest
 
 from coteach.config import config_from_mapping, load_config
 from coteach.runtime.coordinator import RunFailed
+from coteach.runtime.events import RunEvent
 from coteach.runtime.local import LocalRuntime, RunObserver
 from coteach.runtime.metrics import read_metrics
 from coteach.runtime.run_dir import create_run_dir
@@ -37,8 +38,11 @@ def toy_config(peers=2, topology="pair", epochs=6, epoch_size=5, sleep=0.0, **ru
 
 
 class Recorder(RunObserver):
+    """What a run reports: ``events`` as (time, sentence), ``records`` the event records themselves."""
+
     def __init__(self):
         self.events: list[tuple[float, str]] = []
+        self.records: list[RunEvent] = []
         self.steps: list[tuple[float, int]] = []
         self.peers: list[dict] = []
         self.affinity: dict[int, set[int]] = {}
@@ -60,8 +64,9 @@ class Recorder(RunObserver):
                 except ProcessLookupError:
                     pass
 
-    def on_event(self, text):
-        self.events.append((time.monotonic(), text))
+    def on_event(self, event):
+        self.records.append(event)
+        self.events.append((time.monotonic(), event.text))
 
 
 def run_distributed(cfg, run_dir, steps=None, resume=False, observer=None):

@@ -64,9 +64,9 @@ class WallClock(Recorder):
         super().__init__()
         self.wall: list[tuple[float, str]] = []
 
-    def on_event(self, text):
-        super().on_event(text)
-        self.wall.append((time.time(), text))
+    def on_event(self, event):
+        super().on_event(event)
+        self.wall.append((time.time(), event.text))
 
 
 def test_a_peer_that_never_acks_a_checkpoint_is_faulted_within_the_checkpoint_timeout(tmp_path, clean):

@@ -5,7 +5,6 @@ same by a stranger finishes its run with the clean run's trace. Derandomized: th
 same on every run, so it cannot flake; the counts keep it to seconds."""
 from __future__ import annotations
 
-import re
 import tempfile
 import threading
 import tracemalloc
@@ -19,6 +18,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from coteach.runtime import protocol
+from coteach.runtime.events import EventKind
 from coteach.runtime.metrics import read_metrics
 from coteach.runtime.task import ArraySpec
 from tests.runtime.strangers import huge_dim_maps
@@ -187,11 +187,11 @@ class _Fuzzer(Recorder):
         t.start()
         self.threads.append(t)
 
-    def on_event(self, text):
-        super().on_event(text)
-        m = re.match(r"coordinator at (tcp://\S+)", text)
-        if m and self.endpoint is None:
-            self.endpoint = m.group(1)
+    def on_event(self, event):
+        super().on_event(event)
+        endpoint = event.fields.get("endpoint", "")
+        if event.kind is EventKind.COORDINATOR_STARTED and endpoint.startswith("tcp://") and self.endpoint is None:
+            self.endpoint = endpoint
             self._go()
 
     def on_step(self, plan, records):

@@ -106,9 +106,9 @@ def test_a_nan_loss_is_logged_in_plain_mode_and_no_checkpoint_is_committed_meanw
             PlainLog.__init__(self, stream=out)
             Recorder.__init__(self)
 
-        def on_event(self, text):
-            PlainLog.on_event(self, text)
-            Recorder.on_event(self, text)
+        def on_event(self, event):
+            PlainLog.on_event(self, event)
+            Recorder.on_event(self, event)
 
     result = run_distributed(toy_config(faults=["nanloss:0:3"], checkpoint_every=2), tmp_path / "run",
                              steps=8, observer=Plain())
