@@ -38,7 +38,7 @@ import zmq
 
 from coteach.runtime.config import ConfigError
 from coteach.runtime.coordinator import TELEMETRY_VERSION as VERSION
-from coteach.runtime.events import EventError, RunEvent, from_dict
+from coteach.runtime.events import EventError, RunEvent, fit, from_dict
 from coteach.runtime.local import RunObserver
 from coteach.runtime.schedule import StepPlan
 from coteach.runtime.sockets import telemetry_pub
@@ -122,7 +122,7 @@ class TelemetryPublisher(RunObserver):
             new = [e for e in self.state.events if e.seq > self._sent_seq]
         for e in new:
             self._send({"type": "event", "run_id": self._run_id(), "seq": e.seq, "time": e.time,
-                        "event": e.record.to_dict()})
+                        "event": fit(e.record).to_dict()})
             self._sent_seq = e.seq
 
     def _run_id(self) -> str:
@@ -137,7 +137,7 @@ class TelemetryPublisher(RunObserver):
                     "first_step": s.first_step, "last_step": s.last_step, "steps_done": s.steps_done,
                     "status": s.status, "elapsed_s": s.elapsed(), "incarnation": s.incarnation,
                     "peers": s.peer_dicts(),
-                    "events": [[e.seq, e.time, e.record.to_dict()] for e in list(s.events)[-EVENTS_REPLAYED:]]}
+                    "events": [[e.seq, e.time, fit(e.record).to_dict()] for e in list(s.events)[-EVENTS_REPLAYED:]]}
         self._info_at = time.monotonic()
         self._send(body)
 

@@ -240,6 +240,21 @@ def from_dict(obj: Any) -> RunEvent:
     return RunEvent(kind, obj["peer"], obj["step"], checked)
 
 
+def fit(event: RunEvent) -> RunEvent:
+    """``event`` within :func:`from_dict`'s bounds, for sending elsewhere: longer texts cut (ending in
+    "…"), lists and mappings shortened to :data:`MAX_ITEMS`; a record within them is returned as is."""
+    def cut(v: Any, limit: int) -> Any:
+        if isinstance(v, str):
+            return v if len(v) <= limit else v[: limit - 1] + "…"
+        if isinstance(v, tuple):
+            return tuple(cut(x, MAX_NAME) for x in v[:MAX_ITEMS])
+        if isinstance(v, Mapping):
+            return {cut(k, MAX_NAME): x for k, x in list(v.items())[:MAX_ITEMS]}
+        return v
+    fields = {name: cut(value, MAX_TEXT) for name, value in event.fields.items()}
+    return event if fields == dict(event.fields) else RunEvent(event.kind, event.peer, event.step, fields)
+
+
 # -- text ------------------------------------------------------------------------------------------------
 def _no_checkpoint(e: RunEvent) -> str:
     f = e.fields
@@ -291,4 +306,4 @@ def render(event: RunEvent) -> str:
     return _TEXT[event.kind](event)
 
 
-__all__ = ["EventError", "EventKind", "RunEvent", "SPECS", "Spec", "UnknownKind", "from_dict", "render"]
+__all__ = ["EventError", "EventKind", "RunEvent", "SPECS", "Spec", "UnknownKind", "fit", "from_dict", "render"]

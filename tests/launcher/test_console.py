@@ -12,7 +12,7 @@ import pytest
 import zmq
 from rich.console import Console
 
-from coteach.runtime.events import EventKind, RunEvent
+from coteach.runtime.events import EventKind, RunEvent, fit
 from coteach.runtime.schedule import StepPlan
 from launcher.console import ConsoleState, cores_of, hostname, render
 from launcher.telemetry import MAX_BYTES, TOPIC, TelemetryPublisher, apply, parse_message
@@ -192,6 +192,10 @@ def test_invalid_event_messages_are_dropped():
     for event in bad_events:
         assert parse_message(event_frames(event)) is None, event
     assert parse_message(event_frames(GOOD_EVENT, text="the old way")) is None  # a key too many
+    # what a publisher sends is within the bounds: a huge warning is cut, not dropped
+    huge = RunEvent.of(EventKind.WARNING, category="UserWarning", message="m" * 10000, where="x.py:1")
+    assert parse_message(event_frames(huge.to_dict())) is None
+    assert parse_message(event_frames(fit(huge).to_dict()))["event"].fields["message"].endswith("m…")
     body = {"v": 2, "type": "event", "run_id": "abc123", "seq": 3, "time": 1.0}
     assert parse_message(frames(body)) is None                               # no event
     assert parse_message(frames({**body, "text": "checkpoint at step 5: x"})) is None  # version 1's text

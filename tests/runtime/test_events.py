@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from coteach.runtime.events import SPECS, EventError, EventKind, RunEvent, UnknownKind, from_dict, render
+from coteach.runtime.events import SPECS, EventError, EventKind, RunEvent, UnknownKind, fit, from_dict, render
 
 ROOT = Path(__file__).resolve().parents[2]
 K = EventKind
@@ -114,6 +114,19 @@ def test_from_dict_refuses_unknown_kinds_and_oversized_input():
         from_dict({"kind": "checkpoint", "peer": None, "step": 5, "fields": {"path": "x"}, "text": "hi"})
     # made here, a long text is fine (bounds are for input from elsewhere)
     assert RunEvent.of(K.CHECKPOINT, step=5, path="x" * 5000).step == 5
+
+
+def test_fit_brings_a_record_within_the_bounds_of_from_dict():
+    big = RunEvent.of(K.WARNING, category="UserWarning", message="m" * 10000, where="x.py:1")
+    with pytest.raises(EventError):
+        from_dict(big.to_dict())
+    sent = from_dict(fit(big).to_dict())
+    assert len(sent.fields["message"]) == 4096 and sent.fields["message"].endswith("…")
+    many = RunEvent.of(K.NO_CHECKPOINT, step=1, peers=list(range(100)), losses=[["x" * 100]] * 100)
+    sent = from_dict(fit(many).to_dict())
+    assert len(sent.fields["peers"]) == 64 and len(sent.fields["losses"][0][0]) == 64
+    small = RunEvent.of(K.CHECKPOINT, step=5, path="x")
+    assert fit(small) is small
 
 
 def _on_event_calls(path: Path):
