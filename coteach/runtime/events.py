@@ -8,7 +8,8 @@ TensorBoard). Whoever needs to act on an event (the console's peer table, a test
 Every kind declares in :data:`SPECS` whether it has a peer and a step, and the exact names and types of
 its fields; a record that does not match is refused when it is made (:class:`EventError`), so
 :func:`render` never fails. :func:`from_dict` rebuilds a record from its JSON form (:meth:`RunEvent.to_dict`,
-what telemetry carries) and also checks sizes: it is safe on input from a socket.
+what telemetry carries) and also checks sizes: it is safe on input from a socket; :func:`fit` cuts a
+record to those sizes before it is sent.
 """
 from __future__ import annotations
 
