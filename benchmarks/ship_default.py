@@ -2,23 +2,31 @@
 
     .venv/bin/python benchmarks/ship_default.py RUN [--out coteach/flow/default_weights] [--val-samples 64]
                                                 [--every-checkpoint] [--average K] [--against-default]
+                                                [--small-motion F]
 
 Every network of RUN's latest checkpoint (with ``--every-checkpoint``: of every committed checkpoint) is
 scored on RUN's own held-out synthetic validation set (never on the real benchmarks it will be reported
 on); the one with the lowest AEPE is written to ``--out`` with the run's resolved config and a
 recipe.json (the command that trained it, the selection, every score). ``--average K`` adds one
 candidate per network, its weights averaged over the last K committed checkpoints (the steps of a run
-this short are noisy; their mean often generalises better than any one of them). With ``--against-default`` the
+this short are noisy; their mean often generalises better than any one of them). ``--small-motion F`` adds a
+second set, the run's generator with its motions scaled by F, and the criterion becomes the mean over both
+sets of AEPE / zero-flow AEPE (a run's log-uniform motions to tens of px under-weight the few-px regime of
+Middlebury, Sintel and FlyingChairs). With ``--against-default`` the
 weights shipped now are scored on the same pairs too, and stay unless a network of RUN beats them
 (scores of two runs' own validation sets are not comparable: each run draws its pairs from its seed).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shlex
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -42,32 +50,38 @@ def main(argv=None) -> int:
                    help="also a candidate per network: its weights averaged over the last K committed checkpoints")
     p.add_argument("--against-default", action="store_true",
                    help="also score the weights shipped now on the same pairs; keep them unless RUN beats them")
+    p.add_argument("--small-motion", type=float, default=0.0, metavar="F",
+                   help="also score on pairs of the run's generator with its motions scaled by F (e.g. 0.125); "
+                        "the criterion is then the mean over both sets of AEPE / zero-flow AEPE")
     args = p.parse_args(argv)
     run = Path(args.run)
     cfg = run_config(run)
-    _, samples = open_samples("synthetic", cfg.task_config.data, args.val_samples)
+    validation = Validation.of(cfg.task_config.data, args.val_samples, args.small_motion)
     committed = [Manifest.from_json(m.read_text(encoding="utf-8"), str(m))
                  for m in sorted(run.glob("checkpoints/step_*/manifest.json"))]
     manifests = committed if args.every_checkpoint else [read_latest(run)]
     if args.average and len(committed) < args.average:
         raise SystemExit(f"--average {args.average}: {run} has only {len(committed)} committed checkpoints")
-    scores: dict[tuple[int, int], float] = {}
+    scores: dict[tuple[int, int], float] = {}  # the criterion (Validation.score)
+    details: dict[tuple[int, int], dict[str, float]] = {}  # AEPE on each validation set
     for manifest in manifests:
         path = step_dir(run, manifest.step) / "manifest.json"
         for peer in range(len(manifest.peers)):
             predict, _ = model_predictor(str(path), peer)
-            scores[manifest.step, peer] = float(evaluate(samples, predict)[0]["all/epe"])
-            print(f"step {manifest.step} network {peer}: synthetic validation AEPE "
-                  f"{scores[manifest.step, peer]:.3f}", flush=True)
-    averaged: dict[int, tuple[float, dict]] = {}  # peer -> (score, averaged weights)
+            scores[manifest.step, peer], details[manifest.step, peer] = validation.score(predict)
+            print(f"step {manifest.step} network {peer}: {validation.describe(details[manifest.step, peer])}",
+                  flush=True)
+    averaged: dict[int, tuple[float, dict]] = {}  # peer -> (criterion, averaged weights)
+    averaged_details: dict[int, dict[str, float]] = {}
     window = committed[-args.average:] if args.average else []
     for peer in range(len(window[-1].peers) if window else 0):
         weights = average_weights([m.load_peer(run, peer)["model"] for m in window])
         predict, network = model_predictor(str(step_dir(run, window[-1].step) / "manifest.json"), peer)
         network.model.load_state_dict(weights)
-        averaged[peer] = (float(evaluate(samples, predict)[0]["all/epe"]), weights)
-        print(f"network {peer} averaged over steps {window[0].step}..{window[-1].step}: synthetic validation "
-              f"AEPE {averaged[peer][0]:.3f}", flush=True)
+        criterion, averaged_details[peer] = validation.score(predict)
+        averaged[peer] = (criterion, weights)
+        print(f"network {peer} averaged over steps {window[0].step}..{window[-1].step}: "
+              f"{validation.describe(averaged_details[peer])}", flush=True)
     step, best = min(scores, key=scores.__getitem__)
     best_score, weights = scores[step, best], None
     if averaged and min(v[0] for v in averaged.values()) < best_score:
@@ -75,24 +89,31 @@ def main(argv=None) -> int:
         step, (best_score, weights) = window[-1].step, averaged[best]
     replaced = None
     if args.against_default:
-        shipped = shipped_score(samples)
-        print(f"the weights shipped now: synthetic validation AEPE {shipped:.3f} on the same pairs", flush=True)
+        shipped = shipped_score(validation)
+        print(f"the weights shipped now: criterion {shipped:.3f} on the same pairs", flush=True)
         if shipped <= best_score:
             print(f"kept the shipped weights: no network of {run} beats them ({best_score:.3f} at best)")
             return 0
-        replaced = {"sha256": shipped_sha256(), "validation_aepe_on_these_pairs": shipped}
+        replaced = {"sha256": shipped_sha256(), validation.criterion_key + "_on_these_pairs": shipped}
     where = "every committed checkpoint" if args.every_checkpoint else "the latest checkpoint"
     if args.average:
         where += f", and each network's weights averaged over the last {args.average} checkpoints"
+    chosen_details = ([averaged_details[q] for q in sorted(averaged)] if weights is not None
+                      else [details[s, q] for s, q in sorted(details) if s == step])
+    by_step = lambda key: {str(s): [details[s, q][key] for r, q in sorted(details) if r == s]  # noqa: E731
+                           for s in sorted({s for s, _ in details})}
     recipe = {"command": args.command or f"coteach launch --config {run / 'config.yaml'}",
-              "selected_by": f"lowest AEPE on the run's {args.val_samples} held-out synthetic validation pairs, "
-                             f"among the networks of {where}",
-              "validation_aepe": ([averaged[q][0] for q in sorted(averaged)] if weights is not None
-                                  else [scores[s, q] for s, q in sorted(scores) if s == step]),
-              "validation_aepe_by_step": {str(s): [scores[s, q] for r, q in sorted(scores) if r == s]
-                                          for s in sorted({s for s, _ in scores})},
+              "selected_by": f"{validation.criterion_text(args.val_samples)}, among the networks of {where}",
+              "validation_aepe": [d["run"] for d in chosen_details],
+              "validation_aepe_by_step": by_step("run"),
+              **({"small_motion_factor": args.small_motion,
+                  "small_motion_aepe": [d["small"] for d in chosen_details],
+                  "small_motion_aepe_by_step": by_step("small"),
+                  "zero_flow_aepe": validation.zero} if args.small_motion else {}),
               **({"averaged_steps": [m.step for m in window],
-                  "validation_aepe_averaged": [averaged[q][0] for q in sorted(averaged)]} if averaged else {}),
+                  "validation_aepe_averaged": [averaged_details[q]["run"] for q in sorted(averaged)],
+                  **({"small_motion_aepe_averaged": [averaged_details[q]["small"] for q in sorted(averaged)]}
+                     if args.small_motion else {})} if averaged else {}),
               **({"weights": f"the mean of network {best}'s weights over steps "
                              f"{window[0].step}..{window[-1].step}"} if weights is not None else {}),
               "init_from": cfg.run.init_from,
@@ -112,10 +133,64 @@ def average_weights(states: list[dict]) -> dict:
             for k, v in last.items()}
 
 
-def shipped_score(samples: list) -> float:
-    """AEPE of the weights shipped in the package now on ``samples``."""
+@dataclass
+class Validation:
+    """The synthetic pairs every candidate is scored on: ``sets["run"]``, the run's own held-out pairs, and
+    with a small-motion factor ``sets["small"]``, the run's generator with its motions scaled down (the
+    small-motion benchmarks' regime, which the run's log-uniform motions to tens of px under-weight)."""
+
+    sets: dict[str, list]
+    zero: dict[str, float]  # zero-flow AEPE of each set (its scale), when there are two
+
+    @classmethod
+    def of(cls, data_cfg, count: int, small_motion: float) -> "Validation":
+        sets = {"run": open_samples("synthetic", data_cfg, count)[1]}
+        if small_motion:
+            sets["small"] = open_samples("synthetic", small_motion_data(data_cfg, small_motion), count)[1]
+        zero = {}
+        if len(sets) > 1:
+            still = lambda a, b: np.zeros((*a.shape[:2], 2), np.float32)  # noqa: E731
+            zero = {name: float(evaluate(pairs, still)[0]["all/epe"]) for name, pairs in sets.items()}
+        return cls(sets, zero)
+
+    @property
+    def criterion_key(self) -> str:
+        return "validation_aepe" if len(self.sets) == 1 else "mean_aepe_over_zero"
+
+    def criterion_text(self, count: int) -> str:
+        if len(self.sets) == 1:
+            return f"lowest AEPE on the run's {count} held-out synthetic validation pairs"
+        return (f"lowest mean, over the run's {count} held-out synthetic validation pairs and {count} pairs of "
+                f"its generator with motions scaled down, of AEPE / zero-flow AEPE")
+
+    def score(self, predict) -> tuple[float, dict[str, float]]:
+        """(the criterion, the AEPE on each set) of ``predict``."""
+        per = {name: float(evaluate(pairs, predict)[0]["all/epe"]) for name, pairs in self.sets.items()}
+        if len(per) == 1:
+            return per["run"], per
+        return sum(per[n] / self.zero[n] for n in per) / len(per), per
+
+    def describe(self, per: dict[str, float]) -> str:
+        return ", ".join(f"{'synthetic validation' if n == 'run' else 'small-motion'} AEPE {v:.3f}"
+                         + (f" (zero flow {self.zero[n]:.3f})" if self.zero else "") for n, v in per.items())
+
+
+def small_motion_data(data_cfg, factor: float):
+    """``data_cfg`` with its generator's motions (translations, rotation, scale change) scaled by ``factor``
+    and another seed, so that its pairs are not the run's validation pairs at a smaller scale."""
+    syn = data_cfg.synthetic
+    lo, hi = syn.scale_range
+    small = dataclasses.replace(syn, max_translation=syn.max_translation * factor,
+                                background_motion=syn.background_motion * factor,
+                                max_rotation_deg=syn.max_rotation_deg * factor,
+                                scale_range=(1 - (1 - lo) * factor, 1 + (hi - 1) * factor), seed=syn.seed + 7919)
+    return dataclasses.replace(data_cfg, synthetic=small)
+
+
+def shipped_score(validation: Validation) -> float:
+    """The criterion of the weights shipped in the package now on ``validation``."""
     predict, _ = model_predictor(None, None)
-    return float(evaluate(samples, predict)[0]["all/epe"])
+    return validation.score(predict)[0]
 
 
 def shipped_sha256() -> str | None:

@@ -63,7 +63,7 @@ def test_every_checkpoint_ships_the_best_network_of_any_step(run, tmp_path, monk
 def test_against_default_keeps_the_shipped_weights_unless_beaten_on_the_same_pairs(run, tmp_path, monkeypatch, shipped):
     seen = []
     monkeypatch.setattr(ship_default, "evaluate", lambda samples, predict: ({"all/epe": 5.0}, None))
-    monkeypatch.setattr(ship_default, "shipped_score", lambda samples: seen.append(len(samples)) or shipped)
+    monkeypatch.setattr(ship_default, "shipped_score", lambda v: seen.append(len(v.sets["run"])) or shipped)
     folder = tmp_path / "weights"
     assert ship_default.main([str(run), "--out", str(folder), "--val-samples", "2", "--against-default"]) == 0
     assert seen == [2]  # scored on the run's own validation pairs
@@ -77,11 +77,10 @@ def test_against_default_keeps_the_shipped_weights_unless_beaten_on_the_same_pai
 
 def test_the_shipped_weights_score_like_any_network(run):
     """shipped_score runs the package's default weights through the same metric."""
-    from launcher.evaluate import open_samples
     from coteach.flow.trained import run_config
 
-    _, samples = open_samples("synthetic", run_config(run).task_config.data, 1)
-    assert 0.0 < ship_default.shipped_score(samples) < 1e3
+    validation = ship_default.Validation.of(run_config(run).task_config.data, 1, 0.0)
+    assert 0.0 < ship_default.shipped_score(validation) < 1e3
 
 
 @pytest.mark.timeout(900)
@@ -102,3 +101,31 @@ def test_average_ships_the_mean_of_the_last_checkpoints_when_it_scores_best(run,
     assert all(torch.allclose(shipped[k], (two[k].double() + three[k].double()).div(2).float(), atol=1e-6)
                for k in two if two[k].is_floating_point())
     assert not all(torch.equal(shipped[k], three[k].float()) for k in three if three[k].is_floating_point())
+
+
+def test_small_motion_scores_on_a_second_set_and_chooses_by_the_mean_ratio_to_zero_flow(run, tmp_path, monkeypatch):
+    """--small-motion F: the pairs of the run's generator with motions x F (another seed) are a second set;
+    a candidate's criterion is the mean over both sets of AEPE / zero-flow AEPE."""
+    cfg = ship_default.run_config(run).task_config.data
+    small = ship_default.small_motion_data(cfg, 0.25)
+    assert small.synthetic.background_motion == cfg.synthetic.background_motion * 0.25
+    assert small.synthetic.max_translation == cfg.synthetic.max_translation * 0.25
+    assert small.synthetic.seed != cfg.synthetic.seed and small.synthetic.height == cfg.synthetic.height
+    v = ship_default.Validation.of(cfg, 2, 0.25)
+    assert set(v.sets) == {"run", "small"} and v.zero["small"] < v.zero["run"]  # smaller motions
+    # run set: network 0 better; small set: network 1 much better -> network 1 wins on the mean ratio
+    epe = {"run": [1.0, 1.2], "small": [0.9 * v.zero["small"], 0.2 * v.zero["small"]]}
+    calls = iter([("run", 0), ("small", 0), ("run", 1), ("small", 1)])
+
+    def fake(samples, predict):
+        name, peer = next(calls)
+        assert samples is v.sets[name]
+        return {"all/epe": epe[name][peer]}, None
+
+    monkeypatch.setattr(ship_default.Validation, "of", classmethod(lambda cls, *a: v))
+    monkeypatch.setattr(ship_default, "evaluate", fake)
+    folder = tmp_path / "weights"
+    assert ship_default.main([str(run), "--out", str(folder), "--val-samples", "2", "--small-motion", "0.25"]) == 0
+    recipe = json.loads((folder / "recipe.json").read_text())
+    assert recipe["peer"] == 1 and recipe["small_motion_aepe"] == epe["small"]
+    assert "zero-flow AEPE" in recipe["selected_by"] and recipe["zero_flow_aepe"] == v.zero
