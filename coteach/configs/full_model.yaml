@@ -1,15 +1,17 @@
 # The default weights' recipe: the paper's AMFlow (6 levels 16..192 channels, context network, FMM and
 # CMM at every decoded level; ~2.4 M parameters), two networks co-teaching (pair), unsupervised, on a CPU.
 #   coteach launch --config configs/full_model.yaml --run-dir runs/full_model
-#   python benchmarks/ship_default.py runs/full_model/stage3-refine --every-checkpoint --out coteach/flow/default_weights
+#   python benchmarks/ship_default.py runs/full_model/stage4-polish --every-checkpoint --average 4 \
+#       --small-motion 0.125 --against-default
 # Stage 1 (128x128, embedded noise textures, motions to ~40 px) leaves the zero-flow plateau: the coarse
 # levels' photometric term is L1+SSIM, whose gradient at zero flow points at the motion where census's
-# barely does (benchmarks/photometric_gradient.py, docs/decisions.md). Stages 2 and 3 (192x320) refine both
+# barely does (benchmarks/photometric_gradient.py, docs/decisions.md). Stages 2-4 (192x320) refine both
 # networks on pairs textured from real frames (texture_root: a folder of KITTI and DAVIS frames, never an
 # evaluation image), a third grey, with log-uniform motions to 80 px (KITTI's tail), self-supervision on
-# in their last epochs. Measured on a 2-core VM: stage 1 ~1.5 s/step, stages 2-3 ~5 s/step per pinned core
-# (BENCHMARKS.md). The shipped weights: stage 2 stopped at step 473 of 500, stage 3 run from it (init_from)
-# and stopped at step 555 of 700; network 1 at stage 3's step 200 (the recipe.json beside the weights).
+# in their last epochs (stage 4, polish: from its start, at a lower rate). Measured on a 2-core VM: stage 1
+# ~1.5 s/step, stages 2-4 ~4-6 s/step per pinned core (BENCHMARKS.md). The shipped weights: stage 2 stopped
+# at step 473 of 500, stage 3 run from it (init_from) and stopped at step 555 of 700, stage 4 run from that
+# (all 600 steps); network 1's weights averaged over stage 4's steps 450-600 (the recipe.json beside the weights).
 task: flow
 seed: 1
 batch_size: 4

@@ -35,8 +35,9 @@ def test_the_package_ships_small_default_weights_with_their_recipe():
 def test_default_weights_beat_zero_flow_on_middlebury_rubberwhale():
     """Middlebury RubberWhale (colour, GT known): finite flow of the input's shape, and an AEPE below
     zero flow's (the default weights are not on the zero-flow plateau). RubberWhale moves under 3 px, the
-    full network's weakest regime (measured 1.08 vs zero flow 1.26; the 2-level network it replaced: below
-    0.8 of zero), hence the margin of 10 %."""
+    full network's weakest regime: measured 0.70 vs zero flow 1.26 (the stage-3 weights shipped before:
+    1.08; a single stage-4 checkpoint chosen on the large-motion validation pairs alone: 1.37), so a
+    default 20 % better than zero flow, as the 2-level network it replaced was."""
     if not PAIR.is_dir():
         pytest.skip(f"real Middlebury pair not found at {PAIR} (set COTEACH_DATA)")
     from coteach.data.formats import read_flo
@@ -51,7 +52,7 @@ def test_default_weights_beat_zero_flow_on_middlebury_rubberwhale():
     assert flow.shape == (1, 2, *img1.shape[:2]) and torch.isfinite(flow).all()
     pred = flow[0].permute(1, 2, 0).numpy()
     ours, zero = aepe(pred, gt, known), aepe(np.zeros_like(gt), gt, known)
-    assert ours < 0.9 * zero, (ours, zero)
+    assert ours < 0.8 * zero, (ours, zero)
 
 
 def test_the_default_weights_are_the_paper_s_full_network():

@@ -2,15 +2,15 @@ task: flow
 seed: 1
 batch_size: 4
 schedule:
-  epochs: 7
+  epochs: 6
   epoch_size: 100
   tau: 0.8
   tk_fraction: 0.1
   lambda2_max: 0.15
-  lambda2_start: 0.714
-  lambda2_ramp: 0.05
-  lr: 0.00015
-  lr_decay: 0.93
+  lambda2_start: 0.0
+  lambda2_ramp: 0.1
+  lr: 6.0e-05
+  lr_decay: 0.9
 runtime:
   kind: distributed
   peers: 2
@@ -18,7 +18,7 @@ runtime:
   threads: 1
   device: cpu
   pin_cores: true
-  checkpoint_every: 100
+  checkpoint_every: 50
   max_restarts: 2
   transport: ipc
   bind: null
@@ -28,11 +28,12 @@ runtime:
   step_deadline_factor: 10.0
   step_deadline_floor_s: 30.0
   join_timeout_s: 120.0
+  checkpoint_timeout_s: 60.0
   max_bad_messages: 100
   curve: false
   keys_dir: null
   faults: []
-init_from: runs/full_model/stage2-large
+init_from: runs/full_model_s3
 model:
   fmm: true
   cmm: true
@@ -89,7 +90,7 @@ data:
     texture: images
     texture_root: ../shared/data/frames
     grey_fraction: 0.33
-    seed: 3
+    seed: 4
   root: null
   resize: null
   crop: null
