@@ -240,7 +240,7 @@ def score_default(results: dict, datasets: dict[str, list]) -> None:
     """Add the row of the default weights shipped in the package (if any), scored on the same pairs."""
     import torch
 
-    from coteach.flow.default_model import DEFAULT_DIR, read_recipe
+    from coteach.tasks.flow.default_model import DEFAULT_DIR, read_recipe
     from coteach.runtime.checkpoint import CheckpointError
 
     try:

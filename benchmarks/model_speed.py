@@ -30,7 +30,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from coteach.flow.model import AMFlow, ModelConfig  # noqa: E402
+from coteach.tasks.flow.model import AMFlow, ModelConfig  # noqa: E402
 
 
 def pin_to_one_core() -> int:

@@ -1,6 +1,6 @@
-"""Ship one network of a flow run as the default weights (coteach/flow/default_model.py).
+"""Ship one network of a flow run as the default weights (coteach/tasks/flow/default_model.py).
 
-    .venv/bin/python benchmarks/ship_default.py RUN [--out coteach/flow/default_weights] [--val-samples 64]
+    .venv/bin/python benchmarks/ship_default.py RUN [--out coteach/tasks/flow/default_weights] [--val-samples 64]
                                                 [--every-checkpoint] [--average K] [--against-default]
                                                 [--small-motion F]
 
@@ -32,8 +32,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from coteach.eval.metrics import evaluate  # noqa: E402
-from coteach.flow.default_model import DEFAULT_DIR, save_default  # noqa: E402
-from coteach.flow.trained import run_config  # noqa: E402
+from coteach.tasks.flow.default_model import DEFAULT_DIR, save_default  # noqa: E402
+from coteach.tasks.flow.trained import run_config  # noqa: E402
 from coteach.runtime.checkpoint import Manifest, read_latest, step_dir  # noqa: E402
 from launcher.evaluate import model_predictor, open_samples  # noqa: E402
 

@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from coteach.config import load_config  # noqa: E402
-from coteach.flow import losses, model as model_mod, objective as objective_mod, occlusion  # noqa: E402
+from coteach.tasks.flow import losses, model as model_mod, objective as objective_mod, occlusion  # noqa: E402
 from coteach.runtime.sampler import StepSource  # noqa: E402
 from coteach.runtime.schedule import plan_step  # noqa: E402
 

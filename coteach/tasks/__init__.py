@@ -82,7 +82,7 @@ def tools_of(task: str) -> "TaskTools":
 
 
 TASKS: dict[str, TaskEntry] = {
-    "flow": TaskEntry("flow", "coteach.flow.task", "FlowConfig", "FlowTask", tools="coteach.flow.tools"),
-    "stereo": TaskEntry("stereo", "coteach.stereo.task", "StereoConfig", "StereoTask", tools="coteach.stereo.tools"),
-    "toy": TaskEntry("toy", "coteach.toy.task", "ToyConfig", "ToyTask"),
+    "flow": TaskEntry("flow", "coteach.tasks.flow.task", "FlowConfig", "FlowTask", tools="coteach.tasks.flow.tools"),
+    "stereo": TaskEntry("stereo", "coteach.tasks.stereo.task", "StereoConfig", "StereoTask", tools="coteach.tasks.stereo.tools"),
+    "toy": TaskEntry("toy", "coteach.tasks.toy.task", "ToyConfig", "ToyTask"),
 }

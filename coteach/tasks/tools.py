@@ -1,6 +1,6 @@
 """What a task offers ``coteach eval``, ``coteach infer`` and ``coteach export``: :class:`TaskTools`.
 
-A task declares its tools in the registry, ``TaskEntry(..., tools="coteach.flow.tools")``: that module
+A task declares its tools in the registry, ``TaskEntry(..., tools="coteach.tasks.flow.tools")``: that module
 defines ``TOOLS``, an object with the members of :class:`TaskTools`. The launcher drives the commands
 (arguments, progress, tables, JSON, the output folder, videos, the terminal preview) and reaches the
 task only through these members, so it imports no task package (docs/tasks.md, "Tools").

@@ -55,8 +55,8 @@ def test_miniature_accuracy_study_produces_every_row(tmp_path):
     import torch
 
     import ship_default
-    from coteach.flow.default_model import load_default
-    from coteach.flow.inference import predict_flow
+    from coteach.tasks.flow.default_model import load_default
+    from coteach.tasks.flow.inference import predict_flow
 
     for variant, count in (("pair", 2), ("ring3", 3)):
         folder = tmp_path / f"w_{variant}"

@@ -45,18 +45,18 @@ def _drills():
 
 
 def test_the_source_fingerprint_follows_what_a_run_executes(tmp_path):
-    """The fault-free reference of the flow cells once ran with another version of coteach/flow than a
+    """The fault-free reference of the flow cells once ran with another version of coteach/tasks/flow than a
     cell (a colleague's edit in between): the drills fingerprint the source and compare like with like."""
     drills = _drills()
-    for rel in ("coteach/runtime/a.py", "coteach/flow/b.py", "launcher/c.py", "configs/toy.yaml",
-                "configs/demo.yaml", "coteach/flow/notes.txt"):
+    for rel in ("coteach/runtime/a.py", "coteach/tasks/flow/b.py", "launcher/c.py", "configs/toy.yaml",
+                "configs/demo.yaml", "coteach/tasks/flow/notes.txt"):
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / rel).write_text(rel)
     fp = {task: drills.source_fingerprint(task, tmp_path) for task in ("toy", "flow")}
     assert fp == {task: drills.source_fingerprint(task, tmp_path) for task in ("toy", "flow")}
-    (tmp_path / "coteach/flow/notes.txt").write_text("not source")
+    (tmp_path / "coteach/tasks/flow/notes.txt").write_text("not source")
     assert fp == {task: drills.source_fingerprint(task, tmp_path) for task in ("toy", "flow")}
-    (tmp_path / "coteach/flow/b.py").write_text("changed")  # the flow task's code: not run by the toy task
+    (tmp_path / "coteach/tasks/flow/b.py").write_text("changed")  # the flow task's code: not run by the toy task
     assert drills.source_fingerprint("flow", tmp_path) != fp["flow"]
     assert drills.source_fingerprint("toy", tmp_path) == fp["toy"]
     fp = {task: drills.source_fingerprint(task, tmp_path) for task in ("toy", "flow")}

@@ -17,7 +17,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import ship_default  # noqa: E402
 from tests.benchmarks.test_accuracy import TINY  # noqa: E402
 
-from coteach.flow.default_model import load_default  # noqa: E402
+from coteach.tasks.flow.default_model import load_default  # noqa: E402
 from coteach.runtime.checkpoint import Manifest, step_dir  # noqa: E402
 
 
@@ -77,7 +77,7 @@ def test_against_default_keeps_the_shipped_weights_unless_beaten_on_the_same_pai
 
 def test_the_shipped_weights_score_like_any_network(run):
     """shipped_score runs the package's default weights through the same metric."""
-    from coteach.flow.trained import run_config
+    from coteach.tasks.flow.trained import run_config
 
     validation = ship_default.Validation.of(run_config(run).task_config.data, 1, 0.0)
     assert 0.0 < ship_default.shipped_score(validation) < 1e3

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from coteach.data.synthetic import SyntheticConfig, make_sample
-from coteach.flow.warping import warp
+from coteach.tasks.flow.warping import warp
 from coteach.runtime.config import ConfigError, from_mapping
 
 CFG = SyntheticConfig(height=48, width=64, seed=5)

@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from coteach.data.synthetic import SyntheticConfig, make_sample
-from coteach.flow import augment as A
-from coteach.flow.warping import warp
+from coteach.tasks.flow import augment as A
+from coteach.tasks.flow.warping import warp
 from coteach.runtime.config import ConfigError, from_mapping
 
 H, W, B = 48, 64, 3

@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from coteach.flow.dataset import DataConfig, TrainingPairs, random_crop
+from coteach.tasks.flow.dataset import DataConfig, TrainingPairs, random_crop
 from coteach.runtime.config import ConfigError
 from coteach.runtime.local import LocalRuntime
 from tests.flow.flow_helpers import tiny_flow_config

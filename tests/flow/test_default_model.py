@@ -13,10 +13,10 @@ import pytest
 import torch
 
 from coteach.data.formats import read_image
-from coteach.flow.default_model import DEFAULT_DIR, load_default
-from coteach.flow.inference import predict_flow
-from coteach.flow.peer import images_to_tensor
-from coteach.flow.trained import load_trained
+from coteach.tasks.flow.default_model import DEFAULT_DIR, load_default
+from coteach.tasks.flow.inference import predict_flow
+from coteach.tasks.flow.peer import images_to_tensor
+from coteach.tasks.flow.trained import load_trained
 from coteach.runtime.checkpoint import CheckpointError
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -96,7 +96,7 @@ def test_a_stop_during_checkpoint_acks_over_tcp_restarts_and_replays_the_flow_tr
     SIGSTOPped on the CKPT of step 6 (peer 0 has written its file; step 6 is never committed). The
     restart restores step 3 and the run ends with the fault-free trace, every loss bit for bit (the
     drill once reported a difference: its fault-free reference had run with another version of
-    coteach/flow, see the drills' source fingerprint)."""
+    coteach/tasks/flow, see the drills' source fingerprint)."""
     from coteach.runtime.checkpoint import read_latest, step_dir
     from tests.runtime.test_distributed import Recorder, assert_gone
 

@@ -16,9 +16,9 @@ import pytest
 import torch
 
 from coteach.config import config_from_mapping
-from coteach.flow.dataset import validation_samples
-from coteach.flow.inference import predict_flow
-from coteach.flow.peer import images_to_tensor
+from coteach.tasks.flow.dataset import validation_samples
+from coteach.tasks.flow.inference import predict_flow
+from coteach.tasks.flow.peer import images_to_tensor
 from coteach.runtime.local import LocalRuntime
 from coteach.runtime.sampler import StepSource
 

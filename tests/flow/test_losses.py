@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from coteach.data.synthetic import SyntheticConfig, make_sample
-from coteach.flow import losses as L
-from coteach.flow.warping import warp
+from coteach.tasks.flow import losses as L
+from coteach.tasks.flow.warping import warp
 
 
 def _pair(h=48, w=56, index=0):
@@ -88,7 +88,7 @@ def test_masked_photometric_ignores_masked_pixels():
 def test_the_objective_masks_each_direction_with_its_own_map():
     """Forward and backward visibility maps that differ (here: complementary): the forward distance counts
     only where the forward map is 1, the backward distance only where the backward map is 1."""
-    from coteach.flow.objective import LossConfig, Objective
+    from coteach.tasks.flow.objective import LossConfig, Objective
 
     torch.manual_seed(1)
     h, w = 8, 9

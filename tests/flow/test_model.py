@@ -1,4 +1,4 @@
-"""Tests of coteach.flow.model (AMFlow, FMM, CMM, config) and coteach.flow.inference."""
+"""Tests of coteach.tasks.flow.model (AMFlow, FMM, CMM, config) and coteach.tasks.flow.inference."""
 from __future__ import annotations
 
 import dataclasses
@@ -6,8 +6,8 @@ import dataclasses
 import pytest
 import torch
 
-from coteach.flow.inference import pad_to_multiple, predict_flow
-from coteach.flow.model import AMFlow, CostModulation, FlowModulation, ModelConfig
+from coteach.tasks.flow.inference import pad_to_multiple, predict_flow
+from coteach.tasks.flow.model import AMFlow, CostModulation, FlowModulation, ModelConfig
 from coteach.runtime.config import ConfigError, from_mapping
 
 # 4 levels (multiple of 16), decoded at 1/16, 1/8, 1/4: three flows out, small widths.

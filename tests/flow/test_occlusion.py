@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from coteach.data.synthetic import SyntheticConfig, make_sample
-from coteach.flow.occlusion import forward_backward_occlusion, occlusion_from_range, range_map
+from coteach.tasks.flow.occlusion import forward_backward_occlusion, occlusion_from_range, range_map
 
 H, W = 32, 40
 

@@ -1,11 +1,11 @@
-"""Tests of coteach.flow.ops: correlation, warping, resampling, the modulated deformable filter."""
+"""Tests of coteach.tasks.flow.ops: correlation, warping, resampling, the modulated deformable filter."""
 from __future__ import annotations
 
 import pytest
 import torch
 import torch.nn.functional as F
 
-from coteach.flow.ops import (
+from coteach.tasks.flow.ops import (
     area_downsample,
     correlation,
     flow_to_grid,

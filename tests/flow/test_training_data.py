@@ -6,7 +6,7 @@ import pytest
 
 from coteach.data.base import DatasetError
 from coteach.data.formats import write_image
-from coteach.flow.dataset import DataConfig, TrainingPairs, resize_pair
+from coteach.tasks.flow.dataset import DataConfig, TrainingPairs, resize_pair
 from coteach.runtime.local import LocalRuntime
 from tests.data.layouts import make_kitti, make_sintel, rgb
 from tests.flow.flow_helpers import tiny_flow_config

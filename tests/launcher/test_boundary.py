@@ -6,7 +6,7 @@ from pathlib import Path
 import launcher
 
 LAUNCHER = Path(launcher.__file__).parent
-FORBIDDEN = ("coteach.flow", "coteach.stereo", "coteach.toy")
+FORBIDDEN = ("coteach.tasks.flow", "coteach.tasks.stereo", "coteach.tasks.toy")
 
 
 def _imports(path: Path):
@@ -31,8 +31,8 @@ def test_launcher_imports_no_task_package():
 
 def test_the_scan_sees_imports_of_every_form(tmp_path):
     probe = tmp_path / "probe.py"
-    probe.write_text("import coteach.flow.model\nfrom coteach.stereo import tools\n"
-                     "def f():\n    from coteach.toy.task import ToyTask\n"
-                     "import importlib\nimportlib.import_module('coteach.flow.tools')\n")
-    assert sorted(_imports(probe)) == ["coteach.flow.model", "coteach.flow.tools", "coteach.stereo",
-                                       "coteach.toy.task", "importlib"]
+    probe.write_text("import coteach.tasks.flow.model\nfrom coteach.tasks.stereo import tools\n"
+                     "def f():\n    from coteach.tasks.toy.task import ToyTask\n"
+                     "import importlib\nimportlib.import_module('coteach.tasks.flow.tools')\n")
+    assert sorted(_imports(probe)) == ["coteach.tasks.flow.model", "coteach.tasks.flow.tools", "coteach.tasks.stereo",
+                                       "coteach.tasks.toy.task", "importlib"]

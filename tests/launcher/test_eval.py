@@ -86,8 +86,8 @@ def test_eval_help():
 
 
 def test_eval_recipe_scores_every_method_on_every_dataset(tmp_path):
-    from coteach.flow.dataset import validation_samples
-    from coteach.flow.trained import run_config
+    from coteach.tasks.flow.dataset import validation_samples
+    from coteach.tasks.flow.trained import run_config
     from tests.data.layouts import make_middlebury
 
     run = tmp_path / "run"

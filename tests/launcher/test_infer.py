@@ -14,9 +14,9 @@ import torch
 import yaml
 
 from coteach.data.formats import read_flo, read_kitti_flow
-from coteach.flow.inference import predict_flow
-from coteach.flow.peer import images_to_tensor
-from coteach.flow.trained import load_trained
+from coteach.tasks.flow.inference import predict_flow
+from coteach.tasks.flow.peer import images_to_tensor
+from coteach.tasks.flow.trained import load_trained
 from coteach.runtime.local import LocalRuntime
 from coteach.runtime.run_dir import create_run_dir
 from launcher.cli import main

@@ -15,12 +15,12 @@ from coteach.config import config_from_mapping
 from coteach.data.formats import read_image, write_image
 from coteach.runtime.local import LocalRuntime
 from coteach.runtime.run_dir import create_run_dir
-from coteach.stereo.baselines import SGBMConfig, sgbm_disparity, stereo_baseline
-from coteach.stereo.formats import write_kitti_disparity
-from coteach.stereo.peer import predict_disparity
-from coteach.stereo.synthetic import StereoSyntheticConfig, make_stereo_sample
-from coteach.stereo.trained import load_trained_stereo
-from coteach.stereo.visualize import NODES, disparity_to_color
+from coteach.tasks.stereo.baselines import SGBMConfig, sgbm_disparity, stereo_baseline
+from coteach.tasks.stereo.formats import write_kitti_disparity
+from coteach.tasks.stereo.peer import predict_disparity
+from coteach.tasks.stereo.synthetic import StereoSyntheticConfig, make_stereo_sample
+from coteach.tasks.stereo.trained import load_trained_stereo
+from coteach.tasks.stereo.visualize import NODES, disparity_to_color
 from launcher.cli import main
 from tests.data.layouts import real
 from tests.launcher.test_infer import one_error_line
@@ -122,8 +122,8 @@ def test_eval_of_the_baselines_on_the_real_kitti_2012_samples_gives_the_referenc
 
 
 def test_eval_of_a_checkpoint_and_of_zero_disparity_on_the_run_s_held_out_pairs(run, tmp_path, capsys):
-    from coteach.stereo.dataset import validation_pairs
-    from coteach.stereo.trained import load_trained_stereo
+    from coteach.tasks.stereo.dataset import validation_pairs
+    from coteach.tasks.stereo.trained import load_trained_stereo
 
     out = tmp_path / "ckpt.json"
     assert main(["eval", "--task", "stereo", "--checkpoint", str(manifest(run)), "--dataset", "synthetic",

@@ -1,11 +1,11 @@
-"""coteach.runtime must not know about any task: no import of coteach.flow / coteach.stereo."""
+"""coteach.runtime must not know about any task: no import of coteach.tasks.flow / coteach.tasks.stereo."""
 import ast
 from pathlib import Path
 
 import coteach.runtime
 
 RUNTIME = Path(coteach.runtime.__file__).parent
-FORBIDDEN = ("coteach.flow", "coteach.stereo", "coteach.data", "coteach.tasks", "coteach.config")
+FORBIDDEN = ("coteach.tasks.flow", "coteach.tasks.stereo", "coteach.data", "coteach.tasks", "coteach.config")
 
 
 def _imports(path: Path):

@@ -36,7 +36,7 @@ def test_missing_source_is_one_clear_error(tmp_path):
 
 
 def test_a_source_with_other_shapes_is_refused(tmp_path):
-    from coteach.toy.task import ToyConfig, ToyData, ToyTask
+    from coteach.tasks.toy.task import ToyConfig, ToyData, ToyTask
 
     _train(toy_run(), tmp_path / "a")
     run = dataclasses.replace(toy_run(), init_from=str(tmp_path / "a"))

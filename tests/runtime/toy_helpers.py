@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from coteach.runtime.run_config import RunConfig, RuntimeConfig
 from coteach.runtime.schedule import ScheduleConfig
-from coteach.toy.task import ToyConfig, ToyData, ToyTask
+from coteach.tasks.toy.task import ToyConfig, ToyData, ToyTask
 
 
 def toy_run(peers: int = 2, topology: str = "pair", epochs: int = 6, epoch_size: int = 5,

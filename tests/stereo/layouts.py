@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from coteach.data.formats import write_image
-from coteach.stereo.formats import write_kitti_disparity
+from coteach.tasks.stereo.formats import write_kitti_disparity
 from tests.data.layouts import grey, rgb, write_grey
 
 H, W = 10, 14

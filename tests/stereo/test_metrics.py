@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from coteach.runtime.config import ConfigError, from_mapping
-from coteach.stereo.baselines import BMConfig, SGBMConfig, fill_gaps, sgbm_disparity, stereo_baseline
-from coteach.stereo.metrics import DisparityAccumulator, disparity_metrics, evaluate_stereo
-from coteach.stereo.readers import KITTI2012Stereo
+from coteach.tasks.stereo.baselines import BMConfig, SGBMConfig, fill_gaps, sgbm_disparity, stereo_baseline
+from coteach.tasks.stereo.metrics import DisparityAccumulator, disparity_metrics, evaluate_stereo
+from coteach.tasks.stereo.readers import KITTI2012Stereo
 from tests.data.layouts import real
 
 # measured independently when the two KITTI 2012 samples were added: mean over the pairs, disp_occ, grey frames, OpenCV 5.1

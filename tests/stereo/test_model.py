@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 import torch
 
-from coteach.flow.ops import correlation
+from coteach.tasks.flow.ops import correlation
 from coteach.runtime.config import ConfigError, from_mapping
-from coteach.stereo.losses import StereoLossConfig, StereoObjective
-from coteach.stereo.model import (AMStereo, DisparityModulation, HorizontalCostModulation, StereoModelConfig,
+from coteach.tasks.stereo.losses import StereoLossConfig, StereoObjective
+from coteach.tasks.stereo.model import (AMStereo, DisparityModulation, HorizontalCostModulation, StereoModelConfig,
                                   correlation_1d, upsample_disparity)
-from coteach.stereo.synthetic import StereoSyntheticConfig, make_stereo_sample
+from coteach.tasks.stereo.synthetic import StereoSyntheticConfig, make_stereo_sample
 
 SMALL = StereoModelConfig(channels=(8, 12, 16), decoder_channels=(16, 16, 8), output_level=1)
 

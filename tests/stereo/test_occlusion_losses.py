@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from coteach.flow.objective import LossConfig, Objective
-from coteach.stereo.losses import StereoLossConfig, StereoObjective, resize_disparity
-from coteach.stereo.occlusion import disparity_to_flow, lr_occlusion, range_occlusion
-from coteach.stereo.synthetic import StereoSyntheticConfig, make_stereo_sample
+from coteach.tasks.flow.objective import LossConfig, Objective
+from coteach.tasks.stereo.losses import StereoLossConfig, StereoObjective, resize_disparity
+from coteach.tasks.stereo.occlusion import disparity_to_flow, lr_occlusion, range_occlusion
+from coteach.tasks.stereo.synthetic import StereoSyntheticConfig, make_stereo_sample
 
 CFG = StereoSyntheticConfig(height=64, width=128)
 

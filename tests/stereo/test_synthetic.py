@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from coteach.runtime.config import ConfigError
-from coteach.stereo.baselines import stereo_baseline
-from coteach.stereo.metrics import evaluate_stereo
-from coteach.stereo.synthetic import StereoSyntheticConfig, _make_layers, make_stereo_sample, synthetic_stereo_dataset
+from coteach.tasks.stereo.baselines import stereo_baseline
+from coteach.tasks.stereo.metrics import evaluate_stereo
+from coteach.tasks.stereo.synthetic import StereoSyntheticConfig, _make_layers, make_stereo_sample, synthetic_stereo_dataset
 
 CFG = StereoSyntheticConfig(height=64, width=96)
 

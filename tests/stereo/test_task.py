@@ -12,9 +12,9 @@ from coteach.runtime.config import ConfigError
 from coteach.runtime.local import LocalRuntime
 from coteach.runtime.metrics import read_metrics
 from coteach.runtime.schedule import plan_step
-from coteach.stereo.dataset import validation_pairs
-from coteach.stereo.metrics import disparity_metrics
-from coteach.stereo.peer import predict_disparity
+from coteach.tasks.stereo.dataset import validation_pairs
+from coteach.tasks.stereo.metrics import disparity_metrics
+from coteach.tasks.stereo.peer import predict_disparity
 from tests.runtime.test_distributed import run_distributed, run_local
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -158,7 +158,7 @@ def test_the_guides_checklist_passes_for_its_task(guide, name, tmp_path):
 
 def test_the_toy_excerpts_are_the_toy_tasks_code_verbatim():
     excerpts = _of("excerpt")
-    assert len(excerpts) >= 4 and {b.arg for b in excerpts} == {"coteach/toy/task.py"}
+    assert len(excerpts) >= 4 and {b.arg for b in excerpts} == {"coteach/tasks/toy/task.py"}
     for b in excerpts:
         lines = (ROOT / b.arg).read_text(encoding="utf-8").splitlines()
         parts: list[list[str]] = [[]]

@@ -12,7 +12,7 @@ import pytest
 from coteach.tasks import TASKS
 
 ROOT = Path(__file__).resolve().parents[2]
-TASK_PACKAGES = ("coteach.flow", "coteach.stereo", "coteach.toy")
+TASK_PACKAGES = ("coteach.tasks.flow", "coteach.tasks.stereo", "coteach.tasks.toy")
 
 
 def _task_modules_named(path: Path) -> list[str]:
@@ -52,7 +52,7 @@ def test_the_launcher_and_the_config_name_no_task_module_outside_the_registry():
     bad = {p.name: _task_modules_named(p) for p in files if _task_modules_named(p)}
     assert bad == {}, f"generic modules that name a task module (register it in coteach/tasks instead): {bad}"
     # the scan sees what it looks for: a task's tools name its package, the registry every task and its tools
-    assert _task_modules_named(ROOT / "coteach" / "stereo" / "tools.py")
+    assert _task_modules_named(ROOT / "coteach" / "tasks" / "stereo" / "tools.py")
     registry = set(_task_modules_named(ROOT / "coteach" / "tasks" / "__init__.py"))
     assert registry == {TASKS[n].module for n in TASKS} | {TASKS[n].tools for n in TASKS if TASKS[n].tools}
 
@@ -110,3 +110,11 @@ def test_every_task_declares_the_scalars_its_peers_report(name):
     assert all(s.column and s.label for s in TASKS[name].scalars)
     reported = _one_step_scalars(name)
     assert set(declared) <= set(reported), (declared, sorted(reported))
+
+
+def test_the_tasks_live_side_by_side_under_coteach_tasks():
+    """Each registered task is a package coteach/tasks/NAME beside the others and the parts they share."""
+    for name, entry in TASKS.items():
+        assert entry.module.startswith(f"coteach.tasks.{name}."), entry.module
+        assert (ROOT / "coteach" / "tasks" / name / "__init__.py").is_file()
+        assert not (ROOT / "coteach" / name).exists(), f"coteach/{name} is left beside coteach/tasks/{name}"

@@ -1,7 +1,7 @@
 """The default AMFlow shipped in the package, used by ``coteach infer`` / ``eval`` / ``export`` without
 ``--checkpoint``. It is one network of a co-teaching run of ``benchmarks/accuracy.py`` (``--ship``).
 
-The folder :data:`DEFAULT_DIR` (``coteach/flow/default_weights/``) holds
+The folder :data:`DEFAULT_DIR` (``coteach/tasks/flow/default_weights/``) holds
 
 - ``config.yaml``: the resolved config of the run that trained it (the model is rebuilt from it);
 - ``weights.pt``: ``{"model": state_dict}`` of that network, loaded with ``weights_only=True``;
@@ -20,7 +20,7 @@ from typing import Any
 import torch
 
 from coteach.runtime.checkpoint import CheckpointError, Manifest, load_state, read_latest, save_state
-from coteach.flow.trained_network import TrainedFlow, build_model, run_config
+from coteach.tasks.flow.trained_network import TrainedFlow, build_model, run_config
 
 DEFAULT_DIR = Path(__file__).resolve().parent / "default_weights"
 
@@ -49,7 +49,7 @@ def load_default(device: str = "cpu", folder: Path = DEFAULT_DIR) -> TrainedFlow
     model.to(torch.device(device))
     return TrainedFlow(model, cfg.task_config.model, folder, str(recipe.get("run_id", "default")),
                        int(recipe.get("step", 0)), int(recipe.get("peer", 0)),
-                       tuple(cfg.task_config.data.size), label="the default weights (coteach/flow/default_weights)")
+                       tuple(cfg.task_config.data.size), label="the default weights (coteach/tasks/flow/default_weights)")
 
 
 def save_default(run_dir: str | Path, peer: int, target: str | Path, recipe: dict[str, Any],

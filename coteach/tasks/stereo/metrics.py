@@ -94,7 +94,7 @@ class DisparityAccumulator(MetricAccumulator):
 def evaluate_stereo(samples: Iterable, predict: Callable[[np.ndarray, np.ndarray], np.ndarray],
                     reduction: Reduction = "sample") -> tuple[dict[str, float], DisparityAccumulator]:
     """Run ``predict(left, right) -> disparity [H, W]`` on every labelled sample
-    (:class:`~coteach.stereo.readers.StereoSample`; those without GT are passed over) and return
+    (:class:`~coteach.tasks.stereo.readers.StereoSample`; those without GT are passed over) and return
     ``(summary, accumulator)``."""
     acc = DisparityAccumulator()
     for s in samples:

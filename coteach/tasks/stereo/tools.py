@@ -1,22 +1,22 @@
 """The stereo task's tools for ``coteach eval``, ``infer`` and ``export`` (coteach/tasks/tools.py).
 
-- **Networks**: an AMStereo of a stereo run (coteach/stereo/trained.py). The package ships no default
+- **Networks**: an AMStereo of a stereo run (coteach/tasks/stereo/trained.py). The package ships no default
   stereo weights yet: without ``--checkpoint`` and ``--method`` the commands say so in one line. A
   prediction is the left view's disparity ``[H, W]`` (pixels, positive: left ``x`` matches right ``x - d``).
-- **Methods**: OpenCV StereoSGBM (``sgbm``), StereoBM (``bm``) and zero disparity (coteach/stereo/baselines.py,
+- **Methods**: OpenCV StereoSGBM (``sgbm``), StereoBM (``bm``) and zero disparity (coteach/tasks/stereo/baselines.py,
   the parameters of the KITTI reference figures, gaps filled). The search range is the library's 128
   disparities, or for pairs narrower than 512 px a quarter of the width, rounded down to a multiple of 16
   (at least 16), so that a narrow pair (the 128 px wide synthetic ones) keeps columns to match.
 - **Datasets** (``eval --dataset KIND[:ROOT]``): ``synthetic`` (the held-out pairs of the run's data config, or
   the defaults), ``kitti2012`` and ``kitti2015`` (the stereo benchmarks' training frames ``_10``, GT
   ``disp_occ``, noc from ``disp_noc``), ``folder`` (a folder of pairs with ``disparity/`` GT,
-  :class:`~coteach.stereo.readers.StereoFolder`); metrics coteach/stereo/metrics.py, means over pairs.
+  :class:`~coteach.tasks.stereo.readers.StereoFolder`); metrics coteach/tasks/stereo/metrics.py, means over pairs.
 - **infer inputs**: image files as ``LEFT RIGHT`` pairs (``LEFT RIGHT [LEFT RIGHT ...]``), or folders of
-  pairs (``left/`` + ``right/``, or flat ``NAME_left`` / ``NAME_right``: :class:`~coteach.stereo.readers.StereoFolder`).
+  pairs (``left/`` + ``right/``, or flat ``NAME_left`` / ``NAME_right``: :class:`~coteach.tasks.stereo.readers.StereoFolder`).
   Per pair ``NAME.png``, the disparity as a KITTI 16-bit PNG (value = d * 256, 0 = invalid: pixels whose
-  disparity is not > 0), and ``NAME_color.png`` (coteach/stereo/visualize.py).
+  disparity is not > 0), and ``NAME_color.png`` (coteach/tasks/stereo/visualize.py).
 - **export**: two padded views ``[B, 3, H, W]`` in [0, 1] -> the left disparity ``[B, 1, H, W]``
-  (coteach/stereo/export.py).
+  (coteach/tasks/stereo/export.py).
 """
 from __future__ import annotations
 
@@ -32,7 +32,7 @@ from coteach.tasks.tools import ExportFormat, InferOptions, Network, Pair, PairS
 
 METHODS = ("sgbm", "bm", "zero")
 KINDS = ("synthetic", "kitti2012", "kitti2015", "folder")
-#: JSON row key -> metric key of coteach/stereo/metrics.py
+#: JSON row key -> metric key of coteach/tasks/stereo/metrics.py
 ROW_KEYS = {"epe": "all/epe", "d1_all": "all/d1", "bad1": "all/bad1", "bad2": "all/bad2", "bad3": "all/bad3",
             "noc_epe": "noc/epe", "noc_d1": "noc/d1", "noc_bad1": "noc/bad1", "noc_bad2": "noc/bad2",
             "noc_bad3": "noc/bad3", "occ_epe": "occ/epe"}
@@ -52,8 +52,8 @@ def search_range(width: int, default: int) -> int:
 
 
 def network(trained) -> Network:
-    """A :class:`~coteach.stereo.trained.TrainedStereo` as the commands' :class:`~coteach.tasks.tools.Network`."""
-    from coteach.stereo.peer import predict_disparity
+    """A :class:`~coteach.tasks.stereo.trained.TrainedStereo` as the commands' :class:`~coteach.tasks.tools.Network`."""
+    from coteach.tasks.stereo.peer import predict_disparity
 
     device = str(next(trained.model.parameters()).device)
 
@@ -87,18 +87,18 @@ class StereoTools:
 
     @property
     def min_onnx_opset(self) -> int:
-        from coteach.flow.export import MIN_ONNX_OPSET
+        from coteach.tasks.flow.export import MIN_ONNX_OPSET
 
         return MIN_ONNX_OPSET
 
     # -- networks and methods -------------------------------------------------------------------
     def load(self, checkpoint: Optional[str], peer: Optional[int], device: str = "cpu") -> Network:
-        from coteach.stereo.trained import load_trained_stereo
+        from coteach.tasks.stereo.trained import load_trained_stereo
 
         return network(load_trained_stereo(checkpoint, peer, device))
 
     def baseline(self, method: str) -> Predict:
-        from coteach.stereo import baselines
+        from coteach.tasks.stereo import baselines
 
         if method == "zero":
             return baselines.zero_disparity
@@ -118,11 +118,11 @@ class StereoTools:
     # -- eval -----------------------------------------------------------------------------------
     def open_samples(self, spec: str, data_config: Any, count: int) -> list:
         from coteach.data.paths import data_root
-        from coteach.stereo import readers
+        from coteach.tasks.stereo import readers
 
         kind, _, root = spec.partition(":")
         if kind == "synthetic":
-            from coteach.stereo.dataset import StereoDataConfig, validation_pairs
+            from coteach.tasks.stereo.dataset import StereoDataConfig, validation_pairs
 
             pairs = validation_pairs(data_config or StereoDataConfig(), count)
             return [readers.StereoSample(f"synthetic_{i:03d}", s.left, s.right, s.disparity,
@@ -140,7 +140,7 @@ class StereoTools:
         return list(ds)
 
     def score(self, predict: Predict, method: str, spec: str, samples: list) -> Scores:
-        from coteach.stereo.metrics import evaluate_stereo
+        from coteach.tasks.stereo.metrics import evaluate_stereo
 
         if not any(s.disparity is not None for s in samples):
             raise DatasetError(f"--dataset {spec}: no samples with ground truth disparity to score")
@@ -156,7 +156,7 @@ class StereoTools:
     # -- infer ----------------------------------------------------------------------------------
     def sources(self, inputs: list[str]) -> list[PairSource]:
         from coteach.data.base import IMAGE_EXTENSIONS
-        from coteach.stereo.readers import StereoFolder
+        from coteach.tasks.stereo.readers import StereoFolder
 
         paths = [Path(p) for p in inputs]
         for p in paths:
@@ -189,7 +189,7 @@ class StereoTools:
             if pair and (training / b / pair[0].name).is_file():
                 return [str(pair[0]), str(training / b / pair[0].name)], f"KITTI stereo 2012 {pair[0].stem} ({training})"
         from coteach.data.formats import write_image
-        from coteach.stereo.synthetic import StereoSyntheticConfig, make_stereo_sample
+        from coteach.tasks.stereo.synthetic import StereoSyntheticConfig, make_stereo_sample
 
         sample = make_stereo_sample(StereoSyntheticConfig(height=192, width=256), 0)
         out.mkdir(parents=True, exist_ok=True)
@@ -200,8 +200,8 @@ class StereoTools:
 
     def write(self, base: Path, prediction: np.ndarray, options: InferOptions) -> np.ndarray:
         from coteach.data.formats import write_image
-        from coteach.stereo.formats import write_kitti_disparity
-        from coteach.stereo.visualize import disparity_to_color
+        from coteach.tasks.stereo.formats import write_kitti_disparity
+        from coteach.tasks.stereo.visualize import disparity_to_color
 
         valid = np.isfinite(prediction) & (prediction > 0)
         write_kitti_disparity(base.with_name(base.name + ".png"), prediction, valid)
@@ -215,7 +215,7 @@ class StereoTools:
     # -- export ---------------------------------------------------------------------------------
     def export(self, network: Network, fmt: ExportFormat, path: Path, batch: int, height: int, width: int,
                opset: int) -> str:
-        from coteach.stereo.export import export_onnx, export_torchscript
+        from coteach.tasks.stereo.export import export_onnx, export_torchscript
 
         if fmt == "torchscript":
             export_torchscript(network.model, path, batch, height, width, network.origin)

@@ -1,7 +1,7 @@
 """A trained AMFlow from a checkpoint, for ``coteach infer``, ``coteach eval`` and ``coteach export``.
 
 ``ckpt`` may be ``None`` or ``"default"``: the default weights shipped in the package
-(coteach/flow/default_model.py); else a run folder, a manifest or a peer file of a flow run, found,
+(coteach/tasks/flow/default_model.py); else a run folder, a manifest or a peer file of a flow run, found,
 checked and loaded by the loading every task shares (coteach/tasks/trained.py). The model is rebuilt
 from the run's resolved config (``RUN/config.yaml``). Every failure is a
 :class:`~coteach.runtime.checkpoint.CheckpointError` naming the file and the fix.
@@ -12,8 +12,8 @@ import os
 
 import torch
 
-from coteach.flow.default_model import load_default
-from coteach.flow.trained_network import TASK, TrainedFlow, build_model, run_config  # noqa: F401  (interface)
+from coteach.tasks.flow.default_model import load_default
+from coteach.tasks.flow.trained_network import TASK, TrainedFlow, build_model, run_config  # noqa: F401  (interface)
 from coteach.runtime.checkpoint import CheckpointError
 from coteach.tasks import trained as shared
 from coteach.tasks.trained import resolve_checkpoint  # noqa: F401  (part of this module's interface)

@@ -1,7 +1,7 @@
 """The optical-flow task's tools for ``coteach eval``, ``infer`` and ``export`` (coteach/tasks/tools.py).
 
-- **Networks**: an AMFlow of a flow run (coteach/flow/trained.py), or without ``--checkpoint`` the default
-  weights shipped in the package (coteach/flow/default_model.py). A prediction is the forward flow
+- **Networks**: an AMFlow of a flow run (coteach/tasks/flow/trained.py), or without ``--checkpoint`` the default
+  weights shipped in the package (coteach/tasks/flow/default_model.py). A prediction is the forward flow
   ``[H, W, 2]`` (pixels, channel 0 = x) from frame 1 to frame 2.
 - **Methods**: OpenCV's DIS (medium, fast), Farneback and zero flow (coteach/eval/baselines.py).
 - **Datasets** (``eval --dataset KIND[:ROOT]``): synthetic (the held-out pairs of the run's data config, or
@@ -11,9 +11,9 @@
   (natural order, consecutive pairs; nested folders are sequences, :class:`coteach.data.frames.FrameFolder`)
   or video files (consecutive frames, OpenCV). Per pair ``NAME.flo`` (Middlebury) or, with ``--kitti-png``,
   ``NAME.png`` (KITTI 16-bit: R = u*64 + 2^15, G = v*64 + 2^15, B = 1 valid), and ``NAME_color.png``
-  (the Middlebury colour coding, coteach/flow/visualize.py).
+  (the Middlebury colour coding, coteach/tasks/flow/visualize.py).
 - **export**: two padded images ``[B, 3, H, W]`` in [0, 1] -> the forward flow ``[B, 2, H, W]``
-  (coteach/flow/export.py).
+  (coteach/tasks/flow/export.py).
 """
 from __future__ import annotations
 
@@ -38,11 +38,11 @@ def _clean(v: Optional[float]) -> Optional[float]:
 
 
 def network(trained) -> Network:
-    """A :class:`~coteach.flow.trained.TrainedFlow` as the commands' :class:`~coteach.tasks.tools.Network`."""
+    """A :class:`~coteach.tasks.flow.trained.TrainedFlow` as the commands' :class:`~coteach.tasks.tools.Network`."""
     import torch
 
-    from coteach.flow.inference import predict_flow
-    from coteach.flow.trained import run_config
+    from coteach.tasks.flow.inference import predict_flow
+    from coteach.tasks.flow.trained import run_config
     from coteach.tasks.torch_peer import images_to_tensor
 
     device = next(trained.model.parameters()).device
@@ -83,13 +83,13 @@ class FlowTools:
 
     @property
     def min_onnx_opset(self) -> int:
-        from coteach.flow.export import MIN_ONNX_OPSET
+        from coteach.tasks.flow.export import MIN_ONNX_OPSET
 
         return MIN_ONNX_OPSET
 
     # -- networks and methods -------------------------------------------------------------------
     def load(self, checkpoint: Optional[str], peer: Optional[int], device: str = "cpu") -> Network:
-        from coteach.flow.trained import load_trained
+        from coteach.tasks.flow.trained import load_trained
 
         return network(load_trained(checkpoint, peer, device))
 
@@ -104,7 +104,7 @@ class FlowTools:
 
         kind, _, root = spec.partition(":")
         if kind == "synthetic":
-            from coteach.flow.dataset import DataConfig, validation_samples
+            from coteach.tasks.flow.dataset import DataConfig, validation_samples
 
             return [FlowSample(f"synthetic_{i:03d}", s.img1, s.img2, s.flow, None, s.occlusion)
                     for i, s in enumerate(validation_samples(data_config or DataConfig(), count))]
@@ -199,7 +199,7 @@ class FlowTools:
 
     def write(self, base: Path, prediction: np.ndarray, options: InferOptions) -> np.ndarray:
         from coteach.data.formats import write_flo, write_image, write_kitti_flow
-        from coteach.flow.visualize import flow_to_color
+        from coteach.tasks.flow.visualize import flow_to_color
 
         if options.kitti_png:
             write_kitti_flow(base.with_name(base.name + ".png"), prediction)
@@ -215,7 +215,7 @@ class FlowTools:
     # -- export ---------------------------------------------------------------------------------
     def export(self, network: Network, fmt: ExportFormat, path: Path, batch: int, height: int, width: int,
                opset: int) -> str:
-        from coteach.flow.export import export_onnx, export_torchscript
+        from coteach.tasks.flow.export import export_onnx, export_torchscript
 
         if fmt == "torchscript":
             export_torchscript(network.model, path, batch, height, width, network.origin)

@@ -19,9 +19,9 @@ from typing import Literal, Optional, Sequence
 import torch
 import torch.nn.functional as F
 
-from coteach.flow import losses
-from coteach.flow.occlusion import forward_backward_occlusion, occlusion_from_range
-from coteach.flow.warping import warp
+from coteach.tasks.flow import losses
+from coteach.tasks.flow.occlusion import forward_backward_occlusion, occlusion_from_range
+from coteach.tasks.flow.warping import warp
 from coteach.runtime.config import ConfigError, field_with
 
 

@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from coteach.flow.model import AMFlow
+from coteach.tasks.flow.model import AMFlow
 
 
 def pad_to_multiple(img: Tensor, multiple: int = 64) -> Tensor:

@@ -39,7 +39,7 @@ import numpy as np
 from coteach.data.base import (IMAGE_EXTENSIONS, DatasetError, FlowDataset, Layout, list_images,
                                natural_key, require_dir)
 from coteach.data.formats import read_image
-from coteach.stereo.formats import DISPARITY_EXTENSIONS, read_disparity, read_kitti_disparity
+from coteach.tasks.stereo.formats import DISPARITY_EXTENSIONS, read_disparity, read_kitti_disparity
 
 _URL_2012 = "https://www.cvlibs.net/datasets/kitti/eval_stereo_flow.php?benchmark=stereo"
 _URL_2015 = "https://www.cvlibs.net/datasets/kitti/eval_scene_flow.php?benchmark=stereo"
@@ -208,7 +208,7 @@ def _disparity_files(folder: Path) -> dict[str, Path]:
 class StereoFolder(StereoDataset):
     """Rectified pairs in ``<root>/left/`` + ``<root>/right/`` (matched by file stem), or flat
     ``NAME_left.*`` + ``NAME_right.*`` files; optional GT in ``<root>/disparity/NAME.*`` (flat:
-    ``NAME_disp.*``), read by :func:`~coteach.stereo.formats.read_disparity` (KITTI PNG, PFM, NPY).
+    ``NAME_disp.*``), read by :func:`~coteach.tasks.stereo.formats.read_disparity` (KITTI PNG, PFM, NPY).
 
     A left view without its right view is a layout error naming both. Samples without a GT file have
     ``disparity`` None; no occlusion map is read.

@@ -1,14 +1,14 @@
 """Training pairs for the stereo task, chosen by ``data.kind``.
 
 - ``synthetic`` (the default): rectified pairs rendered on demand from ``(data.synthetic.seed, index)``
-  (:mod:`coteach.stereo.synthetic`), training indices ``0 .. data.samples - 1``; the held-out pairs
+  (:mod:`coteach.tasks.stereo.synthetic`), training indices ``0 .. data.samples - 1``; the held-out pairs
   (:func:`validation_pairs`) start at the flow task's ``VALIDATION_OFFSET``, which training never reaches;
 - ``kitti2012-stereo`` / ``kitti2015-stereo``: the left and right views of KITTI's stereo frames,
   unlabelled (frame ``data.frame``; the GT of frame 10 is never read for training);
-- ``stereo-folder``: a folder of one's own rectified pairs (:class:`~coteach.stereo.readers.StereoFolder`).
+- ``stereo-folder``: a folder of one's own rectified pairs (:class:`~coteach.tasks.stereo.readers.StereoFolder`).
 
 Real pairs are resized to ``data.resize`` and/or cropped to ``data.crop`` as the flow task's frames
-(:func:`coteach.flow.dataset.resize_pair`, :func:`~coteach.flow.dataset.random_crop`): both views with
+(:func:`coteach.tasks.flow.dataset.resize_pair`, :func:`~coteach.tasks.flow.dataset.random_crop`): both views with
 the same size and at the same random position, drawn from the coordinator's per-step rng, so the pair
 stays rectified (a crop shifts both views alike; a resize scales the disparity with the width).
 """
@@ -19,10 +19,10 @@ from typing import Literal, Optional
 
 import numpy as np
 
-from coteach.flow.dataset import VALIDATION_OFFSET, random_crop, resize_pair
+from coteach.tasks.flow.dataset import VALIDATION_OFFSET, random_crop, resize_pair
 from coteach.runtime.config import ConfigError, field_with
-from coteach.stereo.readers import StereoDataset, open_stereo_dataset
-from coteach.stereo.synthetic import StereoSyntheticConfig, StereoSyntheticSample, make_stereo_sample
+from coteach.tasks.stereo.readers import StereoDataset, open_stereo_dataset
+from coteach.tasks.stereo.synthetic import StereoSyntheticConfig, StereoSyntheticSample, make_stereo_sample
 
 StereoDataKind = Literal["synthetic", "kitti2012-stereo", "kitti2015-stereo", "stereo-folder"]
 

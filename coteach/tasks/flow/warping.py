@@ -4,7 +4,7 @@
 is the centre of the first pixel and ``W - 1`` the centre of the last one, so flows are in pixels of
 the tensor they are applied to. Flow channel 0 is x (u, to the right), channel 1 is y (v, down).
 
-The warp itself lives in :mod:`coteach.flow.ops` (exact at integer displacements, shared by the network
+The warp itself lives in :mod:`coteach.tasks.flow.ops` (exact at integer displacements, shared by the network
 and the losses); this module re-exports it with the coordinate helpers used by the augmentation.
 """
 from __future__ import annotations
@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from coteach.flow.ops import warp  # noqa: F401  (re-exported)
+from coteach.tasks.flow.ops import warp  # noqa: F401  (re-exported)
 
 
 def pixel_grid(height: int, width: int, *, device=None, dtype=torch.float32) -> torch.Tensor:

@@ -38,7 +38,7 @@ Initialisation: PyTorch's defaults for every convolution (ARFlow's ``init_weight
 ARFlow effectively uses them too), except the modulation modules, which start as the identity:
 the FMM's last conv is zero (``D = 0``), the CMM's offset/mask conv is zero (offsets 0, masks
 ``2 * sigmoid(0) = 1``) and its 3x3 weights are the identity kernel (centre 1, others 0). With the
-exact sampling of :mod:`coteach.flow.ops`, a fresh AMFlow computes bit for bit what the plain
+exact sampling of :mod:`coteach.tasks.flow.ops`, a fresh AMFlow computes bit for bit what the plain
 PWC-Lite with the same weights computes.
 """
 from __future__ import annotations
@@ -52,7 +52,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from coteach.flow.ops import (
+from coteach.tasks.flow.ops import (
     area_downsample,
     correlation,
     modulated_deformable_filter,
@@ -359,7 +359,7 @@ class AMFlow(nn.Module):
         m = self.cfg.multiple
         if h % m or w % m:
             raise ValueError(f"AMFlow: H and W must be multiples of {m}, got {h}x{w} "
-                             f"(pad with coteach.flow.inference.pad_to_multiple)")
+                             f"(pad with coteach.tasks.flow.inference.pad_to_multiple)")
 
         # Channels-last from here on (see the module docstring).
         imgs = channels_last(torch.cat([img1, img2], dim=0))

@@ -2,7 +2,7 @@
 
 Config sections owned by this task: ``model``, ``loss``, ``data``, ``augment``, ``optim``.
 Wire format: batch ``img1``/``img2`` uint8 ``[B,H,W,3]``; theta as drawn by
-:func:`coteach.flow.augment.draw_theta`; teaching maps as described in :mod:`coteach.flow.peer`.
+:func:`coteach.tasks.flow.augment.draw_theta`; teaching maps as described in :mod:`coteach.tasks.flow.peer`.
 """
 from __future__ import annotations
 
@@ -10,12 +10,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from coteach.flow import augment
-from coteach.flow.augment import AugmentConfig
-from coteach.flow.dataset import DataConfig, TrainingPairs
-from coteach.flow.model import ModelConfig
-from coteach.flow.objective import LossConfig
-from coteach.flow.peer import FlowPeer, OptimConfig
+from coteach.tasks.flow import augment
+from coteach.tasks.flow.augment import AugmentConfig
+from coteach.tasks.flow.dataset import DataConfig, TrainingPairs
+from coteach.tasks.flow.model import ModelConfig
+from coteach.tasks.flow.objective import LossConfig
+from coteach.tasks.flow.peer import FlowPeer, OptimConfig
 from coteach.runtime.config import ConfigError
 from coteach.runtime.run_config import RunConfig
 from coteach.runtime.schedule import StepPlan

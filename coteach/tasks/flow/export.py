@@ -2,7 +2,7 @@
 
 The exported graph is a :class:`FlowExport`: ``(img1, img2)`` -> the full-resolution forward flow
 ``[B, 2, H, W]`` (pixels, channel 0 = x), images ``[B, 3, H, W]`` floats in [0, 1] already padded to
-a multiple of ``2 ** len(model.channels)`` (see :func:`coteach.flow.inference.pad_to_multiple`).
+a multiple of ``2 ** len(model.channels)`` (see :func:`coteach.tasks.flow.inference.pad_to_multiple`).
 
 A trace records the operations for one input shape: AMFlow's pyramid paddings, tile sizes and
 correlation loops are computed from the shape in Python, so the graph is only valid for the
@@ -10,7 +10,7 @@ correlation loops are computed from the shape in Python, so the graph is only va
 scripted module that checks the shape and raises otherwise, and stores the shape in the extra file
 ``coteach.json`` (with the run, step and peer it came from).
 
-The correlation of :mod:`coteach.flow.ops` is a Python ``autograd.Function``, which a saved graph
+The correlation of :mod:`coteach.tasks.flow.ops` is a Python ``autograd.Function``, which a saved graph
 cannot hold; while tracing, the model calls its forward computation directly (the same operations,
 so the export computes bit for bit what the model computes). For ONNX, the correlation becomes
 shifted products, the CMM filter its ``grid_sample`` implementation and the channels-last copies
@@ -18,7 +18,7 @@ plain tensors (ONNX has no ``as_strided``, weighted ``embedding_bag`` or in-plac
 to float rounding.
 
 :func:`save_torchscript`, :func:`save_onnx` and :func:`traceable` take any two-image network built of
-AMFlow's parts (the stereo task's export uses them, coteach/stereo/export.py).
+AMFlow's parts (the stereo task's export uses them, coteach/tasks/stereo/export.py).
 """
 from __future__ import annotations
 
@@ -33,9 +33,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from coteach.flow import model as model_module
-from coteach.flow import ops
-from coteach.flow.model import AMFlow
+from coteach.tasks.flow import model as model_module
+from coteach.tasks.flow import ops
+from coteach.tasks.flow.model import AMFlow
 
 MIN_ONNX_OPSET = 16
 
@@ -78,7 +78,7 @@ class _NoCtx:
 
 
 def _direct_correlation(f1: Tensor, f2: Tensor, radius: int) -> Tensor:
-    """:func:`coteach.flow.ops.correlation` without the autograd.Function (same operations)."""
+    """:func:`coteach.tasks.flow.ops.correlation` without the autograd.Function (same operations)."""
     out = ops._Correlation.forward(_NoCtx(), f1, f2, int(radius))
     return out if ops._memory_format(f1) == torch.channels_last else out.contiguous()
 
@@ -108,8 +108,8 @@ _SWAPPED = ("correlation", "modulated_deformable_filter", "channels_last")
 
 @contextlib.contextmanager
 def traceable(onnx: bool, modules: Sequence[ModuleType] = (model_module,)) -> Iterator[None]:
-    """While tracing: in every module of ``modules`` (default coteach.flow.model; a network built of its
-    parts, like coteach/stereo/model.py, passes its own module too), the correlation, the CMM filter and
+    """While tracing: in every module of ``modules`` (default coteach.tasks.flow.model; a network built of its
+    parts, like coteach/tasks/stereo/model.py, passes its own module too), the correlation, the CMM filter and
     the channels-last copies become their traceable (``onnx``: ONNX-exportable) equivalents."""
     swaps = {"correlation": _shifted_correlation if onnx else _direct_correlation}
     if onnx:

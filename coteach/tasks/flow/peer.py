@@ -18,10 +18,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from coteach.flow import augment, losses
-from coteach.flow.augment import AugmentConfig
-from coteach.flow.model import AMFlow, ModelConfig
-from coteach.flow.objective import LossConfig, Objective, resize_flow, resize_image, supervised_epe
+from coteach.tasks.flow import augment, losses
+from coteach.tasks.flow.augment import AugmentConfig
+from coteach.tasks.flow.model import AMFlow, ModelConfig
+from coteach.tasks.flow.objective import LossConfig, Objective, resize_flow, resize_image, supervised_epe
 from coteach.runtime.device import HostToDevice
 from coteach.runtime.schedule import StepPlan
 from coteach.runtime.task import Arrays

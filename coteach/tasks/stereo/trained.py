@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 from coteach.runtime.checkpoint import CheckpointError
-from coteach.stereo.model import AMStereo, StereoModelConfig
+from coteach.tasks.stereo.model import AMStereo, StereoModelConfig
 from coteach.tasks import trained as shared
 
 TASK = "stereo"

@@ -1,6 +1,6 @@
 """AMStereo: AMFlow's coarse-to-fine network for disparity, with a 1-D cost volume and 1-D modulation.
 
-Built from the flow task's parts (:mod:`coteach.flow.model`): the same feature pyramid, per-level
+Built from the flow task's parts (:mod:`coteach.tasks.flow.model`): the same feature pyramid, per-level
 1x1 reduction, dense-reduce decoder and dilated context network (with one output channel instead of
 two), the same feature normalisation and FMM/CMM ideas restricted to horizontal offsets. For the
 left view, pyramid level ``l`` = stride ``2**l``::
@@ -39,12 +39,12 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from coteach.flow.model import (LEAKY_SLOPE, REDUCED_CHANNELS, ContextNetwork, CostModulation,
+from coteach.tasks.flow.model import (LEAKY_SLOPE, REDUCED_CHANNELS, ContextNetwork, CostModulation,
                                 FeaturePyramid, FlowDecoder, FlowModulation, ModelConfig, channels_last,
                                 conv, normalize_pair)
-from coteach.flow.ops import area_downsample, correlation, modulated_deformable_filter, warp
+from coteach.tasks.flow.ops import area_downsample, correlation, modulated_deformable_filter, warp
 from coteach.runtime.config import field_with
-from coteach.stereo.occlusion import disparity_to_flow
+from coteach.tasks.stereo.occlusion import disparity_to_flow
 
 
 @dataclass(frozen=True)
@@ -209,7 +209,7 @@ class AMStereo(nn.Module):
         m = self.cfg.multiple
         if h % m or w % m:
             raise ValueError(f"AMStereo: H and W must be multiples of {m}, got {h}x{w} "
-                             f"(pad with coteach.flow.inference.pad_to_multiple)")
+                             f"(pad with coteach.tasks.flow.inference.pad_to_multiple)")
         if with_right:   # batch = (left view, mirrored right view)
             ref = torch.cat([left, right.flip(-1)], dim=0)
             tgt = torch.cat([right, left.flip(-1)], dim=0)

@@ -22,7 +22,7 @@ Ground truth, for the topmost layer ``k`` at each pixel:
 - ``occlusion`` (left): the matched point ``x - d_L`` is outside ``[0, W-1]`` or inside a layer in
   front of ``k`` in the right view; ``occlusion_right`` likewise for ``x + d_R``.
 
-:func:`synthetic_stereo_dataset` wraps ``count`` pairs as a :class:`~coteach.stereo.readers.StereoDataset`
+:func:`synthetic_stereo_dataset` wraps ``count`` pairs as a :class:`~coteach.tasks.stereo.readers.StereoDataset`
 (GT valid everywhere, the left view's occlusion), for the metrics and baselines.
 
 Everything is deterministic from ``(cfg.seed, index)`` (``np.random.default_rng([seed, index])``) and,
@@ -39,7 +39,7 @@ import numpy as np
 from coteach.data import synthetic as flow_synthetic
 from coteach.data.synthetic import _apply, _image_textures, _Layer, _noise_textures, _outside, _to_uint8
 from coteach.runtime.config import ConfigError, field_with
-from coteach.stereo.readers import StereoDataset, StereoSample
+from coteach.tasks.stereo.readers import StereoDataset, StereoSample
 
 
 @dataclass(frozen=True)

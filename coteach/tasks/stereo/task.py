@@ -1,11 +1,11 @@
 """The stereo task plugged into the co-teaching runtime (see coteach/runtime/task.py).
 
-Config sections owned by this task: ``model`` (:class:`~coteach.stereo.model.StereoModelConfig`),
-``loss`` (:class:`~coteach.stereo.losses.StereoLossConfig`), ``data``
-(:class:`~coteach.stereo.dataset.StereoDataConfig`), ``optim`` (:class:`~coteach.tasks.torch_peer.OptimConfig`).
+Config sections owned by this task: ``model`` (:class:`~coteach.tasks.stereo.model.StereoModelConfig`),
+``loss`` (:class:`~coteach.tasks.stereo.losses.StereoLossConfig`), ``data``
+(:class:`~coteach.tasks.stereo.dataset.StereoDataConfig`), ``optim`` (:class:`~coteach.tasks.torch_peer.OptimConfig`).
 Wire format: batch ``left``/``right`` uint8 ``[B,H,W,3]``; no theta (no augmentation: stereo has no
 self-supervision term yet, so ``schedule.lambda2_max`` must be 0); teaching maps ``occ_left``,
-``occ_right`` as described in :mod:`coteach.stereo.peer`. Every topology (pair, ring, mean, self)
+``occ_right`` as described in :mod:`coteach.tasks.stereo.peer`. Every topology (pair, ring, mean, self)
 works as for flow: the runtime routes the maps, the task never sees the topology.
 """
 from __future__ import annotations
@@ -18,10 +18,10 @@ from coteach.runtime.config import ConfigError
 from coteach.runtime.run_config import RunConfig
 from coteach.runtime.schedule import StepPlan
 from coteach.runtime.task import Arrays, ArraySpec
-from coteach.stereo.dataset import StereoDataConfig, TrainingStereoPairs
-from coteach.stereo.losses import StereoLossConfig
-from coteach.stereo.model import StereoModelConfig
-from coteach.stereo.peer import MAPS, StereoPeer
+from coteach.tasks.stereo.dataset import StereoDataConfig, TrainingStereoPairs
+from coteach.tasks.stereo.losses import StereoLossConfig
+from coteach.tasks.stereo.model import StereoModelConfig
+from coteach.tasks.stereo.peer import MAPS, StereoPeer
 from coteach.tasks.scalars import TEACHING_SCALARS, Scalar
 from coteach.tasks.torch_peer import OptimConfig
 

@@ -8,8 +8,8 @@ Teaching maps (float16, at loss resolution ``[B,1,h,w]``, bounds [0, 1]):
 - ``occ_right``: O_R, likewise, for the right view.
 
 One step: :meth:`StereoPeer.teach` forwards both views (the right view as the mirrored problem in the
-same batch, :class:`~coteach.stereo.model.AMStereo`), computes its occlusion maps
-(:meth:`~coteach.stereo.losses.StereoObjective.occlusion`) and sends them filtered by R(T);
+same batch, :class:`~coteach.tasks.stereo.model.AMStereo`), computes its occlusion maps
+(:meth:`~coteach.tasks.stereo.losses.StereoObjective.occlusion`) and sends them filtered by R(T);
 :meth:`StereoPeer.learn` masks its photometric loss with its teacher's maps, adds lambda1 x the
 smoothness, and steps Adam (FMM/CMM parameters at ``optim.modulation_lr_scale`` x the lr, as flow).
 There is no self-supervision term (lambda2): the task refuses ``schedule.lambda2_max > 0``.
@@ -22,12 +22,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from coteach.flow.inference import pad_to_multiple
+from coteach.tasks.flow.inference import pad_to_multiple
 from coteach.runtime.device import HostToDevice
 from coteach.runtime.schedule import StepPlan
 from coteach.runtime.task import Arrays
-from coteach.stereo.losses import StereoLossConfig, StereoObjective
-from coteach.stereo.model import AMStereo, StereoModelConfig
+from coteach.tasks.stereo.losses import StereoLossConfig, StereoObjective
+from coteach.tasks.stereo.model import AMStereo, StereoModelConfig
 from coteach.tasks.torch_peer import (OptimConfig, TorchPeer, from_wire, images_to_tensor, make_adam, scaled_groups,
                                       teaching_stats, threshold, to_wire)
 

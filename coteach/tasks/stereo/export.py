@@ -1,10 +1,10 @@
 """Exporting a trained AMStereo: TorchScript and ONNX, as the flow task exports AMFlow.
 
 The exported graph is a :class:`StereoExport`: ``(left, right)`` ``[B, 3, H, W]`` floats in [0, 1],
-already padded to a multiple of ``2 ** len(model.channels)`` (:func:`coteach.flow.inference.pad_to_multiple`)
+already padded to a multiple of ``2 ** len(model.channels)`` (:func:`coteach.tasks.flow.inference.pad_to_multiple`)
 -> the left view's full-resolution disparity ``[B, 1, H, W]`` in pixels. AMStereo is built of AMFlow's
 parts, so the tracing (one input shape per graph, the TorchScript shape check, the ONNX-friendly
-correlation and CMM filter) is coteach/flow/export.py's, applied to this model's module as well.
+correlation and CMM filter) is coteach/tasks/flow/export.py's, applied to this model's module as well.
 """
 from __future__ import annotations
 
@@ -13,10 +13,10 @@ import os
 import torch
 from torch import Tensor, nn
 
-from coteach.flow import export as flow_export
-from coteach.flow import model as flow_model
-from coteach.stereo import model as stereo_model
-from coteach.stereo.model import AMStereo
+from coteach.tasks.flow import export as flow_export
+from coteach.tasks.flow import model as flow_model
+from coteach.tasks.stereo import model as stereo_model
+from coteach.tasks.stereo.model import AMStereo
 
 MODULES = (flow_model, stereo_model)
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import torch
 
-from coteach.flow.warping import warp
+from coteach.tasks.flow.warping import warp
 
 
 def range_map(flow_21: torch.Tensor) -> torch.Tensor:

@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from coteach.flow.model import AMFlow, ModelConfig
+from coteach.tasks.flow.model import AMFlow, ModelConfig
 from coteach.tasks import trained as shared
 
 TASK = "flow"

@@ -3,7 +3,7 @@ edge-aware smoothness for disparity, and the occlusion maps a network hands its 
 
 A left disparity ``d_L`` is the flow ``(-d_L, 0)`` from the left view to the right one, and a right
 disparity ``d_R`` the flow ``(+d_R, 0)`` back, so the photometric term is the flow task's, unchanged
-(:class:`coteach.flow.objective.Objective`: census at the finest loss level, L1+SSIM at the coarser
+(:class:`coteach.tasks.flow.objective.Objective`: census at the finest loss level, L1+SSIM at the coarser
 ones, fitted census windows, Charbonnier penalty, the teacher's mask ``1 - S(O)``), with the left
 view as frame 1 and the right view as frame 2::
 
@@ -12,13 +12,13 @@ view as frame 1 and the right view as frame 2::
     L_sm = 1/2 [ sm(d_L, I_L) + sm(d_R, I_R) ],  sm = the paper's eq. (6) on the one-channel disparity
     L    = L_ph + lambda1 L_sm
 
-The smoothness is that of the flow task's :func:`~coteach.flow.losses.smoothness_second_order`
+The smoothness is that of the flow task's :func:`~coteach.tasks.flow.losses.smoothness_second_order`
 applied to the disparity itself: on the flow ``(-d, 0)`` it would average in the all-zero second
 component and halve the term, so the value here is twice the flow objective's on the same fields
 (the same lambda1 then weighs the same disparity roughness as for flow's u alone). The
 self-supervision term (the DDFlow-style crop/transform target) is left to the plug-in.
 
-Occlusion maps for the partner (the soft left-right check of :mod:`coteach.stereo.occlusion`, or
+Occlusion maps for the partner (the soft left-right check of :mod:`coteach.tasks.stereo.occlusion`, or
 the flow task's range map) are computed on the finest disparities area-resized to the loss
 resolution, like the flow task's.
 """
@@ -30,10 +30,10 @@ from typing import Literal, Optional, Sequence
 import torch
 import torch.nn.functional as F
 
-from coteach.flow import losses as flow_losses
-from coteach.flow.objective import LossConfig, Objective, resize_image
+from coteach.tasks.flow import losses as flow_losses
+from coteach.tasks.flow.objective import LossConfig, Objective, resize_image
 from coteach.runtime.config import field_with
-from coteach.stereo.occlusion import ALPHA1, ALPHA2, disparity_to_flow, lr_occlusion, range_occlusion
+from coteach.tasks.stereo.occlusion import ALPHA1, ALPHA2, disparity_to_flow, lr_occlusion, range_occlusion
 
 
 @dataclass(frozen=True)
