@@ -31,7 +31,6 @@ import signal
 import statistics
 import threading
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol, Sequence
@@ -44,10 +43,11 @@ from coteach.runtime.checkpoint import (CheckpointError, Manifest, PeerFile, com
 from coteach.runtime.device import DeviceMismatch, refusal
 from coteach.runtime.events import EventKind, RunEvent
 from coteach.runtime.local import RunObserver, RunResult, check_manifest, resume_step
-from coteach.runtime.metrics import MetricsLog, nonfinite_names, reserved_names, step_record
+from coteach.runtime.metrics import MetricsLog, nonfinite_names, reserved_names
 from coteach.runtime.run_config import RunConfig
 from coteach.runtime.sampler import StepInputs, StepSource
-from coteach.runtime.schedule import plan_step
+from coteach.runtime.schedule import StepPlan, plan_step
+from coteach.runtime.steps import PeerOutcome, newest_commit, run_steps
 from coteach.runtime.sockets import CurveKeys, coordinator_socket, telemetry_pub
 from coteach.runtime.task import Task
 from coteach.runtime.topology import mean_maps, teachers
@@ -499,51 +499,9 @@ class Coordinator:
 
     # -- steps --------------------------------------------------------------------------------------
     def _steps(self, first: int, end: int, log: MetricsLog, result: RunResult) -> None:
-        rt = self.run.runtime
-        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="coteach-prefetch")
-        future: Future[StepInputs] | None = pool.submit(self.source.inputs, first) if first < end else None
-        try:
-            for step in range(first, end):
-                if self._stop_requested:
-                    result.interrupted = True
-                    self.observer.on_event(RunEvent.of(EventKind.INTERRUPTED, step=step))
-                    return
-                t0 = time.perf_counter()
-                plan = plan_step(self.run.schedule, step)
-                assert future is not None
-                inputs = future.result()
-                self._broadcast(protocol.step(self.run_id, self.incarnation, plan, inputs.batch, inputs.theta))
-                # prefetch only once STEP is out: a prefetch started before it holds the GIL and delays it
-                future = pool.submit(self.source.inputs, step + 1) if step + 1 < end else None
-                spec = self.task.exchange_spec(self.run.batch_size, plan)
-                maps = self._collect(protocol.MAPS, step, expected=spec)
-                self._check_maps(maps, spec, step)
-                t_relay = time.perf_counter()
-                for rank, slot in self.slots.items():
-                    src = teachers(rt.topology, rank, self.n)
-                    arrays = (maps[src[0]].arrays if len(src) == 1
-                              else mean_maps([maps[r].arrays for r in src]))
-                    self._send(slot.routing_id, protocol.teach(self.incarnation, step, arrays))
-                relay = time.perf_counter() - t_relay
-                self.relay_s.append(relay)
-                dones = self._collect(protocol.DONE, step)
-                wall = time.perf_counter() - t0
-                self.step_times.append(wall)
-                records = []
-                for rank in range(self.n):
-                    d = dones[rank].fields
-                    self._check_losses(rank, step, d["losses"])
-                    compute = d["timings"].get("teach_s", 0.0) + d["timings"].get("learn_s", 0.0)
-                    records.append(step_record(plan, rank, d["losses"], compute))
-                log.write(records)
-                result.final = records
-                result.steps_done = step + 1
-                self.observer.on_step(plan, records)
-                self._publish(plan.step, records, wall, relay)
-                if rt.checkpoint_every and (step + 1) % rt.checkpoint_every == 0 and step + 1 < end:
-                    result.checkpoint = self._checkpoint(step + 1)
-        finally:
-            pool.shutdown(wait=True, cancel_futures=True)
+        run_steps(_RelayedSteps(self), self.source, self.run.schedule, first, end,
+                  checkpoint_every=self.run.runtime.checkpoint_every, log=log, observer=self.observer,
+                  progress=result, stop_requested=lambda: self._stop_requested)
 
     def _check_maps(self, maps: dict[int, protocol.Message], spec: dict, step: int) -> None:
         """A map that is not finite or outside its declared bounds faults its sender (not its pupil)."""
@@ -582,9 +540,8 @@ class Coordinator:
         manifest (None if there is none) without writing anything when ``step`` is committed already
         (a resume of a finished run, or a stop right after a restore: the committed step's files are
         never rewritten) or a peer reports non-finite losses."""
-        done = committed_step(self.run_dir)
-        committed = None if done is None else step_dir(self.run_dir, done) / "manifest.json"
-        if done == step:
+        same, committed = newest_commit(self.run_dir, step)
+        if same:
             return committed
         if self.nonfinite:
             bad = sorted(self.nonfinite.items())
@@ -626,3 +583,46 @@ class Coordinator:
         frames = protocol.stop(protocol.printable(reason, protocol.MAX_REASON_BYTES // 2))
         for slot in list(self.slots.values()):
             self._send_nowait(slot.routing_id, frames)
+
+
+class _RelayedSteps:
+    """The coordinator's half of a step (coteach/runtime/steps.py): STEP to every peer, MAPS from every
+    peer (checked against the task's spec), TEACH with each peer's teacher maps, DONE from every peer."""
+
+    def __init__(self, coord: Coordinator):
+        self.c = coord
+        self.t0 = 0.0
+        self.wall = self.relay = 0.0
+
+    def begin(self, plan: StepPlan, inputs: StepInputs) -> None:
+        self.t0 = time.perf_counter()
+        self.c._broadcast(protocol.step(self.c.run_id, self.c.incarnation, plan, inputs.batch, inputs.theta))
+
+    def complete(self, plan: StepPlan) -> list[PeerOutcome]:
+        c, step = self.c, plan.step
+        topology = c.run.runtime.topology
+        spec = c.task.exchange_spec(c.run.batch_size, plan)
+        maps = c._collect(protocol.MAPS, step, expected=spec)
+        c._check_maps(maps, spec, step)
+        t_relay = time.perf_counter()
+        for rank, slot in c.slots.items():
+            src = teachers(topology, rank, c.n)
+            arrays = maps[src[0]].arrays if len(src) == 1 else mean_maps([maps[r].arrays for r in src])
+            c._send(slot.routing_id, protocol.teach(c.incarnation, step, arrays))
+        self.relay = time.perf_counter() - t_relay
+        c.relay_s.append(self.relay)
+        dones = c._collect(protocol.DONE, step)
+        self.wall = time.perf_counter() - self.t0
+        c.step_times.append(self.wall)
+        outcomes = []
+        for rank in range(c.n):
+            d = dones[rank].fields
+            c._check_losses(rank, step, d["losses"])
+            outcomes.append(PeerOutcome(d["losses"], d["timings"].get("teach_s", 0.0) + d["timings"].get("learn_s", 0.0)))
+        return outcomes
+
+    def after_step(self, plan: StepPlan, records) -> None:
+        self.c._publish(plan.step, list(records), self.wall, self.relay)
+
+    def checkpoint(self, step: int) -> Path | None:
+        return self.c._checkpoint(step)

@@ -3,10 +3,8 @@
 It is the reference the distributed runtime must equal step for step (same :class:`StepSource`, same
 :func:`route`, same task peers, same arrays) and the throughput baseline it must beat.
 
-One step::
+The step loop is the one both runtimes run (coteach/runtime/steps.py); this runtime's half of a step::
 
-    plan   = plan_step(schedule, step)            # R(T), lambda2, lr
-    inputs = source.inputs(step)                  # identical batch + theta for every peer
     maps_i = peer_i.teach(batch, theta, plan)     # forward; the maps peer i offers
     taught = route(topology, maps)                # the maps each peer learns from
     loss_i = peer_i.learn(taught_i, plan)         # loss, backward, optimiser step
@@ -22,14 +20,15 @@ from typing import Callable, Sequence
 
 import torch
 
-from coteach.runtime.checkpoint import (CheckpointError, Manifest, PeerFile, commit_manifest, committed_step,
-                                        read_latest, save_state, step_dir)
+from coteach.runtime.checkpoint import (CheckpointError, Manifest, PeerFile, commit_manifest, read_latest,
+                                        save_state, step_dir)
 from coteach.runtime.device import peer_device
 from coteach.runtime.events import EventKind, RunEvent
-from coteach.runtime.metrics import MetricsLog, nonfinite_names, step_record
+from coteach.runtime.metrics import MetricsLog, nonfinite_names
 from coteach.runtime.run_config import RunConfig, peer_seed
-from coteach.runtime.sampler import StepSource
-from coteach.runtime.schedule import StepPlan, plan_step
+from coteach.runtime.sampler import StepInputs, StepSource
+from coteach.runtime.schedule import StepPlan
+from coteach.runtime.steps import PeerOutcome, newest_commit, run_steps
 from coteach.runtime.task import Task, TaskPeer
 from coteach.runtime.topology import route
 from coteach.runtime.warm_start import warm_start
@@ -120,9 +119,8 @@ class LocalRuntime:
     def checkpoint(self, step: int) -> Path | None:
         """Write and commit a checkpoint of ``step``; as the coordinator, never rewrite a committed step
         (a resume of a finished run) and commit nothing while a peer's losses are not finite."""
-        done = committed_step(self.run_dir)
-        committed = None if done is None else step_dir(self.run_dir, done) / "manifest.json"
-        if done == step:
+        same, committed = newest_commit(self.run_dir, step)
+        if same:
             return committed
         if self.nonfinite:
             self.observer.on_event(RunEvent.of(EventKind.NO_CHECKPOINT, step=step, peers=sorted(self.nonfinite)))
@@ -153,45 +151,15 @@ class LocalRuntime:
         end = total if steps is None else min(total, start + steps)
         log = MetricsLog(self.run_dir, resume_step=start if resume else None)
         self.observer.on_start(start, end)
-        every = self.run.runtime.checkpoint_every
-        topology = self.run.runtime.topology
         result = RunResult(steps_done=start)
         t_run = time.perf_counter()
         previous = None
         if threading.current_thread() is threading.main_thread():
             previous = signal.signal(signal.SIGINT, lambda *_: self.request_stop())
         try:
-            for step in range(start, end):
-                if self._stop_requested:
-                    result.interrupted = True
-                    self.observer.on_event(RunEvent.of(EventKind.INTERRUPTED, step=step))
-                    break
-                plan = plan_step(self.run.schedule, step)
-                inputs = self.source.inputs(step)
-                t0 = [0.0] * len(self.peers)
-                times = [0.0] * len(self.peers)
-                maps = []
-                for rank, peer in enumerate(self.peers):
-                    t0[rank] = time.perf_counter()
-                    maps.append(peer.teach(inputs.batch, inputs.theta, plan))
-                    times[rank] += time.perf_counter() - t0[rank]
-                taught = route(topology, maps)
-                records = []
-                for rank, peer in enumerate(self.peers):
-                    t = time.perf_counter()
-                    scalars = peer.learn(taught[rank], plan)
-                    times[rank] += time.perf_counter() - t
-                    if nonfinite_names(scalars):
-                        self.nonfinite.add(rank)
-                    else:
-                        self.nonfinite.discard(rank)
-                    records.append(step_record(plan, rank, scalars, times[rank]))
-                log.write(records)
-                result.final = records
-                result.steps_done = step + 1
-                self.observer.on_step(plan, records)
-                if every and (step + 1) % every == 0 and step + 1 < end:
-                    result.checkpoint = self.checkpoint(step + 1)
+            run_steps(_InProcessSteps(self), self.source, self.run.schedule, start, end,
+                      checkpoint_every=self.run.runtime.checkpoint_every, log=log, observer=self.observer,
+                      progress=result, stop_requested=lambda: self._stop_requested)
             result.checkpoint = self.checkpoint(result.steps_done)
         finally:
             if previous is not None:
@@ -199,3 +167,43 @@ class LocalRuntime:
             log.close()
             result.wall_s = time.perf_counter() - t_run
         return result
+
+
+class _InProcessSteps:
+    """The local runtime's half of a step (coteach/runtime/steps.py): every peer's teach, then
+    :func:`route`, then every peer's learn, in rank order, in this process."""
+
+    def __init__(self, runtime: LocalRuntime):
+        self.rt = runtime
+        self.inputs: StepInputs | None = None
+
+    def begin(self, plan: StepPlan, inputs: StepInputs) -> None:
+        self.inputs = inputs
+
+    def complete(self, plan: StepPlan) -> list[PeerOutcome]:
+        rt, inputs = self.rt, self.inputs
+        assert inputs is not None
+        times = [0.0] * len(rt.peers)
+        maps = []
+        for rank, peer in enumerate(rt.peers):
+            t = time.perf_counter()
+            maps.append(peer.teach(inputs.batch, inputs.theta, plan))
+            times[rank] += time.perf_counter() - t
+        taught = route(rt.run.runtime.topology, maps)
+        outcomes = []
+        for rank, peer in enumerate(rt.peers):
+            t = time.perf_counter()
+            scalars = peer.learn(taught[rank], plan)
+            times[rank] += time.perf_counter() - t
+            if nonfinite_names(scalars):
+                rt.nonfinite.add(rank)
+            else:
+                rt.nonfinite.discard(rank)
+            outcomes.append(PeerOutcome(scalars, times[rank]))
+        return outcomes
+
+    def after_step(self, plan: StepPlan, records) -> None:
+        pass
+
+    def checkpoint(self, step: int) -> Path | None:
+        return self.rt.checkpoint(step)
