@@ -1,10 +1,12 @@
-"""Ship one network of a flow run as the default weights (coteach/tasks/flow/default_model.py).
+"""Ship one network of a run as its task's default weights (coteach/tasks/default_weights.py).
 
-    .venv/bin/python benchmarks/ship_default.py RUN [--out coteach/tasks/flow/default_weights] [--val-samples 64]
+    .venv/bin/python benchmarks/ship_default.py RUN [--out FOLDER] [--val-samples 64]
                                                 [--every-checkpoint] [--average K] [--against-default]
                                                 [--small-motion F]
 
-Every network of RUN's latest checkpoint (with ``--every-checkpoint``: of every committed checkpoint) is
+Any task with tools (coteach/tasks/tools.py): the run's config names the task, whose tools load the
+networks, open the held-out synthetic pairs and score them (``TaskTools.primary``: flow's AEPE, stereo's
+EPE); ``--out`` defaults to the task's ``default_weights`` folder. Every network of RUN's latest checkpoint (with ``--every-checkpoint``: of every committed checkpoint) is
 scored on RUN's own held-out synthetic validation set (never on the real benchmarks it will be reported
 on); the one with the lowest AEPE is written to ``--out`` with the run's resolved config and a
 recipe.json (the command that trained it, the selection, every score). ``--average K`` adds one
@@ -26,22 +28,31 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from coteach.eval.metrics import evaluate  # noqa: E402
-from coteach.tasks.flow.default_model import DEFAULT_DIR, save_default  # noqa: E402
-from coteach.tasks.flow.trained import run_config  # noqa: E402
+from coteach.config import load_config  # noqa: E402
 from coteach.runtime.checkpoint import Manifest, read_latest, step_dir  # noqa: E402
-from launcher.evaluate import model_predictor, open_samples  # noqa: E402
+from coteach.tasks import tools_of  # noqa: E402
+from coteach.tasks.default_weights import save_default  # noqa: E402
+from coteach.tasks.tools import TaskTools  # noqa: E402
+from coteach.tasks.trained import run_config as task_run_config  # noqa: E402
+
+
+def run_config(run: Path):
+    """The resolved config of the run folder ``run`` (its task is the one named in it)."""
+    return task_run_config(run, load_config(str(run / "config.yaml")).task)
+
+
+def set_error(tools: TaskTools, samples: list, predict) -> float:
+    """``predict``'s error on labelled ``samples``: the task's primary metric (``tools.primary``)."""
+    return float(tools.score(predict, "candidate", "synthetic", samples).result[tools.primary])
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("run", help="the run folder")
-    p.add_argument("--out", default=str(DEFAULT_DIR))
+    p.add_argument("--out", help="the folder to write (default: the task's default_weights folder)")
     p.add_argument("--val-samples", type=int, default=64)
     p.add_argument("--command", help="the command that trained RUN (for recipe.json)")
     p.add_argument("--every-checkpoint", action="store_true",
@@ -56,7 +67,12 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     run = Path(args.run)
     cfg = run_config(run)
-    validation = Validation.of(cfg.task_config.data, args.val_samples, args.small_motion)
+    tools = tools_of(cfg.task)
+    if args.small_motion and cfg.task != "flow":
+        raise SystemExit(f"--small-motion scales the flow generator's motions; {run} is a {cfg.task!r} run")
+    out_dir = Path(args.out) if args.out else tools.default_weights
+    validation = Validation.of(cfg.task_config.data, args.val_samples, args.small_motion, tools)
+    key = f"validation_{tools.primary}"
     committed = [Manifest.from_json(m.read_text(encoding="utf-8"), str(m))
                  for m in sorted(run.glob("checkpoints/step_*/manifest.json"))]
     manifests = committed if args.every_checkpoint else [read_latest(run)]
@@ -67,7 +83,7 @@ def main(argv=None) -> int:
     for manifest in manifests:
         path = step_dir(run, manifest.step) / "manifest.json"
         for peer in range(len(manifest.peers)):
-            predict, _ = model_predictor(str(path), peer)
+            predict = tools.load(str(path), peer).predict
             scores[manifest.step, peer], details[manifest.step, peer] = validation.score(predict)
             print(f"step {manifest.step} network {peer}: {validation.describe(details[manifest.step, peer])}",
                   flush=True)
@@ -76,9 +92,9 @@ def main(argv=None) -> int:
     window = committed[-args.average:] if args.average else []
     for peer in range(len(window[-1].peers) if window else 0):
         weights = average_weights([m.load_peer(run, peer)["model"] for m in window])
-        predict, network = model_predictor(str(step_dir(run, window[-1].step) / "manifest.json"), peer)
+        network = tools.load(str(step_dir(run, window[-1].step) / "manifest.json"), peer)
         network.model.load_state_dict(weights)
-        criterion, averaged_details[peer] = validation.score(predict)
+        criterion, averaged_details[peer] = validation.score(network.predict)
         averaged[peer] = (criterion, weights)
         print(f"network {peer} averaged over steps {window[0].step}..{window[-1].step}: "
               f"{validation.describe(averaged_details[peer])}", flush=True)
@@ -90,11 +106,14 @@ def main(argv=None) -> int:
     replaced = None
     if args.against_default:
         shipped = shipped_score(validation)
-        print(f"the weights shipped now: criterion {shipped:.3f} on the same pairs", flush=True)
-        if shipped <= best_score:
-            print(f"kept the shipped weights: no network of {run} beats them ({best_score:.3f} at best)")
-            return 0
-        replaced = {"sha256": shipped_sha256(), validation.criterion_key + "_on_these_pairs": shipped}
+        if shipped is None:
+            print(f"no {cfg.task} weights are shipped yet: nothing to beat", flush=True)
+        else:
+            print(f"the weights shipped now: criterion {shipped:.3f} on the same pairs", flush=True)
+            if shipped <= best_score:
+                print(f"kept the shipped weights: no network of {run} beats them ({best_score:.3f} at best)")
+                return 0
+            replaced = {"sha256": shipped_sha256(tools), validation.criterion_key + "_on_these_pairs": shipped}
     where = "every committed checkpoint" if args.every_checkpoint else "the latest checkpoint"
     if args.average:
         where += f", and each network's weights averaged over the last {args.average} checkpoints"
@@ -104,14 +123,14 @@ def main(argv=None) -> int:
                            for s in sorted({s for s, _ in details})}
     recipe = {"command": args.command or f"coteach launch --config {run / 'config.yaml'}",
               "selected_by": f"{validation.criterion_text(args.val_samples)}, among the networks of {where}",
-              "validation_aepe": [d["run"] for d in chosen_details],
-              "validation_aepe_by_step": by_step("run"),
+              key: [d["run"] for d in chosen_details],
+              f"{key}_by_step": by_step("run"),
               **({"small_motion_factor": args.small_motion,
                   "small_motion_aepe": [d["small"] for d in chosen_details],
                   "small_motion_aepe_by_step": by_step("small"),
                   "zero_flow_aepe": validation.zero} if args.small_motion else {}),
               **({"averaged_steps": [m.step for m in window],
-                  "validation_aepe_averaged": [averaged_details[q]["run"] for q in sorted(averaged)],
+                  f"{key}_averaged": [averaged_details[q]["run"] for q in sorted(averaged)],
                   **({"small_motion_aepe_averaged": [averaged_details[q]["small"] for q in sorted(averaged)]}
                      if args.small_motion else {})} if averaged else {}),
               **({"weights": f"the mean of network {best}'s weights over steps "
@@ -120,9 +139,9 @@ def main(argv=None) -> int:
               **({"replaced": replaced} if replaced else {}),
               "shipped_by": shlex.join(["python", "benchmarks/ship_default.py", *(argv or sys.argv[1:])])}
     chosen = next(m for m in committed + manifests if m.step == step)
-    out = save_default(run, best, args.out, recipe, chosen, weights=weights)
+    out = save_default(run, best, out_dir, recipe, chosen, weights=weights)
     print(f"shipped network {best} of {run} step {step}{' (averaged)' if weights is not None else ''} to {out}: "
-          f"{json.dumps(recipe['validation_aepe'])}")
+          f"{json.dumps(recipe[key])}")
     return 0
 
 
@@ -141,17 +160,19 @@ class Validation:
 
     sets: dict[str, list]
     zero: dict[str, float]  # zero-flow AEPE of each set (its scale), when there are two
+    tools: TaskTools = dataclasses.field(default_factory=lambda: tools_of("flow"))
 
     @classmethod
-    def of(cls, data_cfg, count: int, small_motion: float) -> "Validation":
-        sets = {"run": open_samples("synthetic", data_cfg, count)[1]}
+    def of(cls, data_cfg, count: int, small_motion: float, tools: TaskTools | None = None) -> "Validation":
+        tools = tools or tools_of("flow")
+        sets = {"run": tools.open_samples("synthetic", data_cfg, count)}
         if small_motion:
-            sets["small"] = open_samples("synthetic", small_motion_data(data_cfg, small_motion), count)[1]
+            sets["small"] = tools.open_samples("synthetic", small_motion_data(data_cfg, small_motion), count)
         zero = {}
         if len(sets) > 1:
-            still = lambda a, b: np.zeros((*a.shape[:2], 2), np.float32)  # noqa: E731
-            zero = {name: float(evaluate(pairs, still)[0]["all/epe"]) for name, pairs in sets.items()}
-        return cls(sets, zero)
+            still = tools.baseline("zero")
+            zero = {name: set_error(tools, pairs, still) for name, pairs in sets.items()}
+        return cls(sets, zero, tools)
 
     @property
     def criterion_key(self) -> str:
@@ -159,19 +180,20 @@ class Validation:
 
     def criterion_text(self, count: int) -> str:
         if len(self.sets) == 1:
-            return f"lowest AEPE on the run's {count} held-out synthetic validation pairs"
+            return f"lowest {self.tools.primary.upper()} on the run's {count} held-out synthetic validation pairs"
         return (f"lowest mean, over the run's {count} held-out synthetic validation pairs and {count} pairs of "
                 f"its generator with motions scaled down, of AEPE / zero-flow AEPE")
 
     def score(self, predict) -> tuple[float, dict[str, float]]:
         """(the criterion, the AEPE on each set) of ``predict``."""
-        per = {name: float(evaluate(pairs, predict)[0]["all/epe"]) for name, pairs in self.sets.items()}
+        per = {name: set_error(self.tools, pairs, predict) for name, pairs in self.sets.items()}
         if len(per) == 1:
             return per["run"], per
         return sum(per[n] / self.zero[n] for n in per) / len(per), per
 
     def describe(self, per: dict[str, float]) -> str:
-        return ", ".join(f"{'synthetic validation' if n == 'run' else 'small-motion'} AEPE {v:.3f}"
+        metric = self.tools.primary.upper()
+        return ", ".join(f"{'synthetic validation' if n == 'run' else 'small-motion'} {metric} {v:.3f}"
                          + (f" (zero flow {self.zero[n]:.3f})" if self.zero else "") for n, v in per.items())
 
 
@@ -187,14 +209,15 @@ def small_motion_data(data_cfg, factor: float):
     return dataclasses.replace(data_cfg, synthetic=small)
 
 
-def shipped_score(validation: Validation) -> float:
-    """The criterion of the weights shipped in the package now on ``validation``."""
-    predict, _ = model_predictor(None, None)
-    return validation.score(predict)[0]
+def shipped_score(validation: Validation) -> float | None:
+    """The criterion of the task's weights shipped in the package now on ``validation`` (None: none shipped)."""
+    if not (validation.tools.default_weights / "recipe.json").is_file():
+        return None
+    return validation.score(validation.tools.load(None, None).predict)[0]
 
 
-def shipped_sha256() -> str | None:
-    recipe = DEFAULT_DIR / "recipe.json"
+def shipped_sha256(tools: TaskTools | None = None) -> str | None:
+    recipe = (tools or tools_of("flow")).default_weights / "recipe.json"
     return json.loads(recipe.read_text(encoding="utf-8")).get("sha256") if recipe.is_file() else None
 
 

@@ -89,6 +89,8 @@ class TaskTools(Protocol):
     methods: tuple[str, ...]           # classical methods for ``--method`` (:meth:`baseline`)
     dataset_kinds: tuple[str, ...]     # the KINDs of ``eval --dataset KIND[:ROOT]`` (:meth:`open_samples`)
     min_onnx_opset: int                # the lowest ONNX opset :meth:`export` can write
+    primary: str                       # the key of ``Scores.result`` that ranks networks, lower is better
+    default_weights: Path              # the task's default-weights folder (coteach/tasks/default_weights.py)
 
     def load(self, checkpoint: Optional[str], peer: Optional[int], device: str = "cpu") -> Network:
         """The network of ``checkpoint`` (coteach/tasks/trained.py says what it may be); None: the task's

@@ -42,7 +42,7 @@ def test_every_checkpoint_ships_the_best_network_of_any_step(run, tmp_path, monk
     by_step = {int(s): v for s, v in json.loads((real / "recipe.json").read_text())["validation_aepe_by_step"].items()}
     assert sorted(by_step) == [1, 2, 3] and all(len(v) == 2 for v in by_step.values())
     calls = iter(range(6))      # scored in order: step 1 peer 0, step 1 peer 1, step 2 peer 0, ...
-    monkeypatch.setattr(ship_default, "evaluate", lambda samples, predict: ({"all/epe": 0.5 if next(calls) == 1 else 9.0}, None))
+    monkeypatch.setattr(ship_default, "set_error", lambda tools, samples, predict: 0.5 if next(calls) == 1 else 9.0)
     folder = tmp_path / "weights"
     assert ship_default.main([str(run), "--out", str(folder), "--val-samples", "2", "--every-checkpoint"]) == 0
     recipe = json.loads((folder / "recipe.json").read_text())
@@ -62,7 +62,7 @@ def test_every_checkpoint_ships_the_best_network_of_any_step(run, tmp_path, monk
 @pytest.mark.parametrize("shipped", [0.1, 99.0])
 def test_against_default_keeps_the_shipped_weights_unless_beaten_on_the_same_pairs(run, tmp_path, monkeypatch, shipped):
     seen = []
-    monkeypatch.setattr(ship_default, "evaluate", lambda samples, predict: ({"all/epe": 5.0}, None))
+    monkeypatch.setattr(ship_default, "set_error", lambda tools, samples, predict: 5.0)
     monkeypatch.setattr(ship_default, "shipped_score", lambda v: seen.append(len(v.sets["run"])) or shipped)
     folder = tmp_path / "weights"
     assert ship_default.main([str(run), "--out", str(folder), "--val-samples", "2", "--against-default"]) == 0
@@ -86,7 +86,7 @@ def test_the_shipped_weights_score_like_any_network(run):
 @pytest.mark.timeout(900)
 def test_average_ships_the_mean_of_the_last_checkpoints_when_it_scores_best(run, tmp_path, monkeypatch):
     scores = iter([9.0, 9.0, 0.5, 0.7])  # latest step's networks 0, 1, then the averaged networks 0, 1
-    monkeypatch.setattr(ship_default, "evaluate", lambda samples, predict: ({"all/epe": next(scores)}, None))
+    monkeypatch.setattr(ship_default, "set_error", lambda tools, samples, predict: next(scores))
     folder = tmp_path / "weights"
     assert ship_default.main([str(run), "--out", str(folder), "--val-samples", "2", "--average", "2"]) == 0
     recipe = json.loads((folder / "recipe.json").read_text())
@@ -117,13 +117,13 @@ def test_small_motion_scores_on_a_second_set_and_chooses_by_the_mean_ratio_to_ze
     epe = {"run": [1.0, 1.2], "small": [0.9 * v.zero["small"], 0.2 * v.zero["small"]]}
     calls = iter([("run", 0), ("small", 0), ("run", 1), ("small", 1)])
 
-    def fake(samples, predict):
+    def fake(tools, samples, predict):
         name, peer = next(calls)
         assert samples is v.sets[name]
-        return {"all/epe": epe[name][peer]}, None
+        return epe[name][peer]
 
     monkeypatch.setattr(ship_default.Validation, "of", classmethod(lambda cls, *a: v))
-    monkeypatch.setattr(ship_default, "evaluate", fake)
+    monkeypatch.setattr(ship_default, "set_error", fake)
     folder = tmp_path / "weights"
     assert ship_default.main([str(run), "--out", str(folder), "--val-samples", "2", "--small-motion", "0.25"]) == 0
     recipe = json.loads((folder / "recipe.json").read_text())

@@ -174,9 +174,10 @@ def test_eval_on_a_folder_of_pairs_with_disparity_files(tmp_path):
     assert result["mean"]["noc_epe"] is None and result["epe"] > 0
 
 
-def test_stereo_eval_errors_are_one_line(run, tmp_path, capsys):
+def test_stereo_eval_errors_are_one_line(run, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr("coteach.tasks.stereo.trained.DEFAULT_DIR", tmp_path / "not_installed")
     no_default = one_error_line(capsys, ["eval", "--task", "stereo", "--dataset", "synthetic"])
-    assert "no default stereo weights ship with coteach yet" in no_default and "--method sgbm" in no_default
+    assert "no default stereo weights in this install" in no_default and "--method sgbm" in no_default
     assert "not a method of the stereo task (one of sgbm, bm, zero)" in one_error_line(
         capsys, ["eval", "--task", "stereo", "--method", "dis", "--dataset", "synthetic"])
     assert "unknown kind 'middlebury' for the stereo task" in one_error_line(
@@ -244,13 +245,14 @@ def test_infer_example_runs_on_a_sample_pair(tmp_path, capsys):
     assert raw.dtype == np.uint16 and (raw > 0).mean() > 0.5
 
 
-def test_infer_input_errors(run, tmp_path, capsys):
+def test_infer_input_errors(run, tmp_path, capsys, monkeypatch):
     a = tmp_path / "a.png"
     write_image(a, np.zeros((16, 16, 3), np.uint8))
     ckpt = ["--task", "stereo", "--checkpoint", str(run), "--out", str(tmp_path / "o")]
     assert "an even number" in one_error_line(capsys, ["infer", *ckpt, str(a)])
     (tmp_path / "flat").mkdir()
     assert "no left views" in one_error_line(capsys, ["infer", *ckpt, str(tmp_path / "flat")])
+    monkeypatch.setattr("coteach.tasks.stereo.trained.DEFAULT_DIR", tmp_path / "not_installed")
     assert "no default stereo weights" in one_error_line(
         capsys, ["infer", "--task", "stereo", str(a), str(a), "--out", str(tmp_path / "o")])
 

@@ -80,6 +80,13 @@ class FlowTools:
     legend = "colour = direction, saturation = speed"
     methods = tuple(METHODS)
     dataset_kinds = KINDS
+    primary = "aepe"
+
+    @property
+    def default_weights(self) -> Path:
+        from coteach.tasks.flow.default_model import DEFAULT_DIR
+
+        return DEFAULT_DIR
 
     @property
     def min_onnx_opset(self) -> int:

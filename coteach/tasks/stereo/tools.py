@@ -84,6 +84,13 @@ class StereoTools:
     legend = "the KITTI ramp: blue far, through red, green and yellow, to white near; black where invalid"
     methods = METHODS
     dataset_kinds = KINDS
+    primary = "epe"
+
+    @property
+    def default_weights(self) -> Path:
+        from coteach.tasks.stereo import trained
+
+        return trained.DEFAULT_DIR
 
     @property
     def min_onnx_opset(self) -> int:
