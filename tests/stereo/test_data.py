@@ -96,6 +96,13 @@ def test_kitti_stereo_reads_the_official_layout(tmp_path, version, colour):
     assert test[1].disparity is None and "testing" in test.dataset
     other = reader(tmp_path, frame=11)
     assert other.names == ["000000_11", "000003_11"] and other[0].disparity is None
+    # several frames (the multi-view extension): every listed frame that exists, unlabelled, in order
+    views = reader(tmp_path, frames=(11, 10, 15))
+    assert views.names == ["000000_10", "000000_11", "000003_10", "000003_11"]
+    assert all(s.disparity is None for s in views)
+    assert np.array_equal(views[1].left, read_image(tmp_path / "training" / dirs[0] / "000000_11.png"))
+    with pytest.raises(DatasetError, match=r"no <id>_\{05,06\}.png frames"):
+        reader(tmp_path, frames=(5, 6))
 
 
 def test_kitti_stereo_without_noc_has_no_occlusion(tmp_path):

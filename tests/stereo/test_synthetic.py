@@ -76,3 +76,29 @@ def test_synthetic_dataset_feeds_the_metrics():
     assert summary["all/epe"] == pytest.approx(np.mean([make_stereo_sample(CFG, i).disparity.mean()
                                                         for i in (10, 11, 12)]), rel=1e-6)
     assert summary["noc/n"] + summary["occ/n"] == summary["all/n"] == 3 * 64 * 96
+
+
+VARIED = StereoSyntheticConfig(height=64, width=96, background_disparity=0.5, background_max=6.0, ground_slope=0.1,
+                               slope_min=0.0, max_disparity=20.0)
+
+
+def test_a_varied_background_is_no_fixed_ramp_and_still_explains_the_views():
+    """background_max / slope_min: each pair draws its own ground plane (top-row disparity, slope, tilt
+    either way), so the background's disparity is not a function of the pixel's position; the GT still
+    explains the views, and the fixed-ramp configs draw exactly what they drew before."""
+    samples = [make_stereo_sample(VARIED, i) for i in range(8)]
+    tops = [float(s.disparity[0, s.disparity.shape[1] // 2]) for s in samples]
+    assert max(tops) - min(tops) > 2.0                                        # offsets differ between pairs
+    for s in samples:
+        assert s.disparity.min() >= VARIED.background_disparity - 1e-4 and s.disparity.max() <= VARIED.max_disparity
+        err_l = np.abs(s.left - _warp(s.right, -s.disparity)).mean(axis=2)
+        no_shift = np.abs(s.left.astype(np.float32) - s.right).mean()
+        assert err_l[~s.occlusion].mean() < 0.1 * no_shift
+    slopes_x = [np.sign(np.median(np.diff(s.disparity[0]))) for s in samples]
+    assert {-1.0, 1.0} <= set(slopes_x)                                       # tilted both ways
+    fixed = StereoSyntheticConfig(height=64, width=96)
+    assert not fixed.varied_background
+    with pytest.raises(ConfigError, match="background_max: 0.1 is below"):
+        make_stereo_sample(StereoSyntheticConfig(height=64, width=96, background_max=0.1), 0)
+    with pytest.raises(ConfigError, match="slope_min: 0.5 is above"):
+        make_stereo_sample(StereoSyntheticConfig(height=64, width=96, slope_min=0.5), 0)

@@ -18,7 +18,9 @@ from coteach.tasks.stereo.peer import predict_disparity
 from tests.runtime.test_distributed import run_distributed, run_local
 
 ROOT = Path(__file__).resolve().parents[2]
-SCALARS = ("loss", "loss_ph", "loss_sm", "occluded", "filtered", "disagreement")
+SCALARS = ("loss", "loss_ph", "loss_sm", "loss_ss", "occluded", "filtered", "disagreement")
+#: lambda2 from epoch 1 (the ramp over one epoch) to 0.15: the self-supervision crops travel as theta
+SELF_SUPERVISED = {"schedule__lambda2_max": 0.15, "schedule__lambda2_start": 0.2, "schedule__lambda2_ramp": 0.2}
 
 
 def tiny_stereo_config(peers: int = 2, topology: str = "pair", kind: str = "local", **overrides):
@@ -41,9 +43,9 @@ def _scalars(records):
     return [(r["step"], r["peer"], *(r[k] for k in SCALARS)) for r in records]
 
 
-@pytest.mark.parametrize("peers, topology", [(2, "pair"), (3, "ring")])
-def test_stereo_distributed_equals_local_for_20_steps(tmp_path, peers, topology):
-    cfg = tiny_stereo_config(peers=peers, topology=topology, kind="distributed")
+@pytest.mark.parametrize("peers, topology, ss", [(2, "pair", False), (3, "ring", False), (2, "pair", True)])
+def test_stereo_distributed_equals_local_for_20_steps(tmp_path, peers, topology, ss):
+    cfg = tiny_stereo_config(peers=peers, topology=topology, kind="distributed", **(SELF_SUPERVISED if ss else {}))
     assert cfg.run.schedule.total_steps == 20
     run_distributed(cfg, tmp_path / "dist")
     dist = read_metrics(tmp_path / "dist" / "metrics.jsonl")
@@ -51,12 +53,14 @@ def test_stereo_distributed_equals_local_for_20_steps(tmp_path, peers, topology)
     assert len(dist) == len(local) == 20 * peers
     assert any(r["R"] < 1 for r in dist) and any(r["filtered"] > 0 for r in dist)
     assert _scalars(dist) == _scalars(local)
-    assert all("loss_ss" not in r for r in dist)  # no self-supervision term
+    assert all(r["loss_ss"] == 0.0 for r in dist if r["lambda2"] == 0)
+    if ss:   # the term is on from epoch 1, and the crops reached every peer alike
+        assert any(r["lambda2"] > 0 for r in dist) and all(r["loss_ss"] > 0 for r in dist if r["lambda2"] > 0)
 
 
 @pytest.mark.parametrize("peers, topology", [(3, "mean"), (1, "self")])
 def test_stereo_trains_with_every_topology_and_resumes_exactly(tmp_path, peers, topology):
-    cfg = tiny_stereo_config(peers=peers, topology=topology, schedule__epochs=2)
+    cfg = tiny_stereo_config(peers=peers, topology=topology, schedule__epochs=2, **SELF_SUPERVISED)
     straight = run_local(cfg, tmp_path / "straight")
     assert len(straight) == 8 * peers
     assert all(np.isfinite(r["loss"]) for r in straight)
@@ -94,7 +98,7 @@ def test_teaching_maps_are_bounded_filtered_by_r_and_match_the_exchange_spec():
 
 
 @pytest.mark.parametrize("override, message", [
-    ({"schedule__lambda2_max": 0.15}, "schedule.lambda2_max: 0.15 asks for self-supervision"),
+    ({"loss__ss_zoom_max": 0.5}, "ss_zoom_max"),
     ({"data__synthetic": {"height": 36, "width": 48}}, "multiples of 8"),
     ({"data__kind": "stereo-folder"}, "data.root: kind 'stereo-folder' needs data.root"),
     ({"data__kind": "kitti2015-stereo"}, "data.crop: kind 'kitti2015-stereo' needs the training size"),

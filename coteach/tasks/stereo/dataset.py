@@ -35,6 +35,9 @@ class StereoDataConfig:
     root: Optional[str] = field_with(None, help="dataset folder (default for KITTI: its folder under "
                                                 "$COTEACH_DATA)")
     frame: int = field_with(10, bounds=(0, 99), help="kitti*-stereo: which frame's views (_10, _11, ...)")
+    frames: Optional[tuple[int, ...]] = field_with(
+        None, help="kitti*-stereo: several frames' views, unlabelled (KITTI's multi-view frames, e.g. "
+                   "[0, 1, ..., 8, 13, ..., 20]); overrides frame")
     split: Literal["training", "testing"] = field_with("training", help="kitti*-stereo: which split's frames")
     resize: Optional[tuple[int, ...]] = field_with(None, help="[height, width] every pair is resized to")
     crop: Optional[tuple[int, ...]] = field_with(None, help="[height, width] random training crop of both views")
@@ -43,6 +46,8 @@ class StereoDataConfig:
     def validate(self) -> None:
         if self.kind == "synthetic":
             return
+        if self.frames is not None and (not self.frames or any(not 0 <= f <= 99 for f in self.frames)):
+            raise ConfigError(f"data.frames: expected a list of frame numbers 0-99, got {list(self.frames)}")
         if self.kind == "stereo-folder" and not self.root:
             raise ConfigError("data.root: kind 'stereo-folder' needs data.root, the folder of pairs")
         for name in ("resize", "crop"):
@@ -70,7 +75,7 @@ def open_pairs(cfg: StereoDataConfig) -> StereoDataset:
     """The reader of ``cfg.kind`` (a DatasetError names a missing folder or a wrong layout)."""
     options: dict = {"skip_bad": cfg.skip_bad}
     if cfg.kind.startswith("kitti"):
-        options.update(split=cfg.split, frame=cfg.frame)
+        options.update(split=cfg.split, frame=cfg.frame, frames=cfg.frames)
     return open_stereo_dataset(cfg.kind, cfg.root, **options)
 
 

@@ -52,6 +52,8 @@ class StereoLossConfig:
     occlusion: Literal["lr", "range"] = field_with("lr", help="left-right consistency or range map")
     lr_alpha1: float = field_with(ALPHA1, bounds=(0.0, None), help="left-right check: relative tolerance")
     lr_alpha2: float = field_with(ALPHA2, bounds=(1e-3, None), help="left-right check: absolute tolerance, px")
+    ss_zoom_max: float = field_with(1.5, bounds=(1.0, 4.0),
+                                    help="self-supervision: the crop's zoom is drawn from [1, ss_zoom_max]")
 
     def flow_config(self) -> LossConfig:
         """The flow objective's config for the shared photometric and smoothness terms."""

@@ -12,9 +12,11 @@ same batch, :class:`~coteach.tasks.stereo.model.AMStereo`), computes its occlusi
 (:meth:`~coteach.tasks.stereo.losses.StereoObjective.occlusion`) and sends them filtered by R(T);
 :meth:`StereoPeer.learn` masks its photometric loss with its teacher's maps, adds lambda1 x the
 smoothness, and steps Adam (FMM/CMM parameters at ``optim.modulation_lr_scale`` x the lr, as flow).
-There is no self-supervision term (lambda2): the task refuses ``schedule.lambda2_max > 0``.
+With ``plan.lambda2 > 0`` it adds lambda2 x the self-supervision term on the crop of theta's ``box``
+(:mod:`coteach.tasks.stereo.augment`: the network on the cropped pair learns its own full-pair
+disparity where the crop pushed a match out of view and the teacher's map says it was visible).
 
-Scalars: ``loss``, ``loss_ph``, ``loss_sm``, and over both views ``occluded`` (share of O > 0.5),
+Scalars: ``loss``, ``loss_ph``, ``loss_sm``, ``loss_ss`` (0 while lambda2 is 0), and over both views ``occluded`` (share of O > 0.5),
 ``filtered`` (share of O > R) and ``disagreement`` (mean |sent map - teacher's map|).
 """
 from __future__ import annotations
@@ -26,7 +28,9 @@ from coteach.tasks.flow.inference import pad_to_multiple
 from coteach.runtime.device import HostToDevice
 from coteach.runtime.schedule import StepPlan
 from coteach.runtime.task import Arrays
-from coteach.tasks.stereo.losses import StereoLossConfig, StereoObjective
+from coteach.tasks.flow.losses import self_supervision_loss
+from coteach.tasks.stereo import augment
+from coteach.tasks.stereo.losses import StereoLossConfig, StereoObjective, resize_disparity
 from coteach.tasks.stereo.model import AMStereo, StereoModelConfig
 from coteach.tasks.torch_peer import (OptimConfig, TorchPeer, from_wire, images_to_tensor, make_adam, scaled_groups,
                                       teaching_stats, threshold, to_wire)
@@ -57,21 +61,46 @@ class StereoPeer(TorchPeer):
         assert disps_right is not None
         own = self.objective.occlusion(disps_left[0].detach(), disps_right[0].detach())
         maps = {name: to_wire(threshold(o, plan.R)) for name, o in zip(MAPS, own)}
-        self.hold(dict(left=left, right=right, disps_left=disps_left, disps_right=disps_right, own=own, sent=maps))
+        self.hold(dict(left=left, right=right, disps_left=disps_left, disps_right=disps_right, own=own, sent=maps,
+                       box=theta.get("box")))
         return maps
 
     def learn(self, teacher_maps: Arrays, plan: StepPlan) -> dict[str, float]:
         p = self.take()
         occ_left, occ_right = (from_wire(teacher_maps[name], self.device, self.copy, name) for name in MAPS)
         parts = self.objective.loss(p["left"], p["right"], p["disps_left"], p["disps_right"], occ_left, occ_right)
-        self.optimise(parts["loss"], plan, self.optim_cfg.grad_clip)
+        loss, loss_ss = parts["loss"], torch.zeros(())
+        if plan.lambda2 > 0:
+            if p["box"] is None:
+                raise ValueError("lambda2 > 0 but theta has no 'box': the task draws one when "
+                                 "schedule.lambda2_max > 0")
+            box = torch.as_tensor(np.asarray(p["box"]), device=self.device)
+            loss_ss = self._self_supervision(p, box, occ_left.detach(), occ_right.detach())
+            loss = loss + plan.lambda2 * loss_ss
+        self.optimise(loss, plan, self.optim_cfg.grad_clip)
         return {
-            "loss": float(parts["loss"].detach()),
+            "loss": float(loss.detach()),
             "loss_ph": float(parts["loss_ph"].detach()),
             "loss_sm": float(parts["loss_sm"].detach()),
+            "loss_ss": float(loss_ss.detach()),
             **teaching_stats(torch.cat(p["own"], dim=1), np.concatenate([p["sent"][n] for n in MAPS], axis=1),
                              np.concatenate([np.asarray(teacher_maps[n]) for n in MAPS], axis=1), plan.R),
         }
+
+
+    def _self_supervision(self, p: dict, box: torch.Tensor, occ_left: torch.Tensor, occ_right: torch.Tensor
+                          ) -> torch.Tensor:
+        """L_ss of both views (coteach/tasks/stereo/augment.py) at the loss resolution of ``occ_*``."""
+        size = tuple(occ_left.shape[-2:])
+        student_left, student_right = self.model(augment.crop(p["left"], box), augment.crop(p["right"], box))
+        assert student_right is not None
+        terms = []
+        for view, student, full, occ in (("left", student_left, p["disps_left"], occ_left),
+                                         ("right", student_right, p["disps_right"], occ_right)):
+            target = resize_disparity(augment.crop_disparity(full[0].detach(), box), size)
+            mask = augment.self_supervision_mask(target, occ, box, view)
+            terms.append(self_supervision_loss(resize_disparity(student[0], size), target, mask))
+        return 0.5 * (terms[0] + terms[1])
 
 
 @torch.no_grad()

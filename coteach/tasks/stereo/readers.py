@@ -20,7 +20,8 @@ Ground truth of :class:`KITTIStereo` (``gt="occ"``, the default): disparity and 
 and ``valid`` from ``disp_noc``. Images: the first image pair that exists (KITTI 2012: ``colored_0/1``,
 else the grey ``image_0/1``, replicated to 3 channels; KITTI 2015: ``image_2/3``); ``image_dirs``
 overrides it. Only the frame ``_10`` (the stereo benchmark's frame) has GT; ``frame`` picks another
-frame for unlabelled use (e.g. ``11``).
+frame for unlabelled use (e.g. ``11``); ``frames`` several (the multi-view extension's ``_00`` - ``_20``,
+unlabelled: the pairs of every listed frame that exists, named ``<id>_<frame>``).
 
 Every reader is a :class:`StereoDataset`: ``len(ds)``, ``ds[i]``, ``iter(ds)``, ``ds.names``, lazy
 loading, ``skip_bad=True`` (bad samples skipped with a counted warning), and errors as
@@ -116,7 +117,8 @@ class KITTIStereo(StereoDataset):
 
     def __init__(self, root: str | Path, version: Literal[2012, 2015] = 2015,
                  split: Literal["training", "testing"] = "training", gt: Literal["occ", "noc"] = "occ",
-                 image_dirs: tuple[str, str] | None = None, frame: int = 10, skip_bad: bool = False):
+                 image_dirs: tuple[str, str] | None = None, frame: int = 10, skip_bad: bool = False,
+                 frames: tuple[int, ...] | None = None):
         if version not in _VERSIONS:
             raise ValueError(f"KITTI stereo version must be 2012 or 2015, got {version!r}")
         if split not in ("training", "testing"):
@@ -127,8 +129,10 @@ class KITTIStereo(StereoDataset):
         root = Path(root)
         pairs = (tuple(image_dirs),) if image_dirs else v["images"]
         img = " or ".join(f"{a}/ + {b}/" for a, b in pairs)
-        with_gt = split == "training" and frame == 10
-        layout = Layout(v["name"], f"<root>/{split}/{img} with 000000_{frame:02d}.png"
+        wanted = tuple(sorted(set(frames))) if frames else (frame,)
+        with_gt = split == "training" and wanted == (10,)
+        shown = f"{frame:02d}" if not frames else "{" + ",".join(f"{f:02d}" for f in wanted) + "}"
+        layout = Layout(v["name"], f"<root>/{split}/{img} with 000000_{shown}.png"
                         + (f", <root>/training/{v['occ']}/000000_10.png and {v['noc']}/ (16-bit PNG)"
                            if with_gt else ""), f"{v['zip']} at {v['url']}")
         split_dir = require_dir(layout, root, root / split, split)
@@ -138,10 +142,12 @@ class KITTIStereo(StereoDataset):
             raise layout.error(root, "no image folders " + " or ".join(
                 f"{split_dir / a} + {split_dir / b}" for a, b in pairs))
         self.left_dir, self.right_dir = found
-        pattern = re.compile(rf"^(\d{{6}})_{frame:02d}\.png$")
-        ids = sorted(m.group(1) for p in self.left_dir.iterdir() if (m := pattern.match(p.name)))
-        if not ids:
-            raise layout.error(root, f"no <id>_{frame:02d}.png frames in {self.left_dir}")
+        pattern = re.compile(r"^(\d{6})_(\d{2})\.png$")
+        found_names = sorted((m.group(1), int(m.group(2))) for p in self.left_dir.iterdir()
+                             if (m := pattern.match(p.name)) and int(m.group(2)) in wanted)
+        if not found_names:
+            raise layout.error(root, f"no <id>_{shown}.png frames in {self.left_dir}")
+        ids = [i for i, _ in found_names]
         self.gt_dir: Path | None = None
         self.other_dir: Path | None = None
         if with_gt:
@@ -151,11 +157,12 @@ class KITTIStereo(StereoDataset):
             other = split_dir / v["noc" if gt == "occ" else "occ"]
             self.other_dir = other if other.is_dir() else None
         self.gt, self.ids, self.frame = gt, ids, frame
-        super().__init__(v["name"] + ("" if split == "training" else " testing"),
-                         [f"{i}_{frame:02d}" for i in ids], self._load, skip_bad)
+        self.pair_names = [f"{i}_{f:02d}" for i, f in found_names]
+        super().__init__(v["name"] + ("" if split == "training" else " testing"), self.pair_names, self._load,
+                         skip_bad)
 
     def _load(self, index: int) -> StereoSample:
-        name = f"{self.ids[index]}_{self.frame:02d}"
+        name = self.pair_names[index]
         left = read_image(self.left_dir / f"{name}.png")
         right_file = self.right_dir / f"{name}.png"
         if not right_file.exists():
@@ -178,16 +185,16 @@ class KITTIStereo(StereoDataset):
 
 def KITTI2012Stereo(root: str | Path, split: Literal["training", "testing"] = "training",
                     gt: Literal["occ", "noc"] = "occ", image_dirs: tuple[str, str] | None = None,
-                    frame: int = 10, skip_bad: bool = False) -> KITTIStereo:
+                    frame: int = 10, skip_bad: bool = False, frames: tuple[int, ...] | None = None) -> KITTIStereo:
     """KITTI stereo 2012 (``colored_0/1`` if present, else the grey ``image_0/1``; ``disp_occ``/``disp_noc``)."""
-    return KITTIStereo(root, 2012, split, gt, image_dirs, frame, skip_bad)
+    return KITTIStereo(root, 2012, split, gt, image_dirs, frame, skip_bad, frames)
 
 
 def KITTI2015Stereo(root: str | Path, split: Literal["training", "testing"] = "training",
                     gt: Literal["occ", "noc"] = "occ", image_dirs: tuple[str, str] | None = None,
-                    frame: int = 10, skip_bad: bool = False) -> KITTIStereo:
+                    frame: int = 10, skip_bad: bool = False, frames: tuple[int, ...] | None = None) -> KITTIStereo:
     """KITTI stereo 2015 (``image_2/3``; ``disp_occ_0``/``disp_noc_0``)."""
-    return KITTIStereo(root, 2015, split, gt, image_dirs, frame, skip_bad)
+    return KITTIStereo(root, 2015, split, gt, image_dirs, frame, skip_bad, frames)
 
 
 # ----------------------------------------------------------------------------------- pair folders

@@ -10,6 +10,10 @@ pixel, ``d_k(x, y) = a_k + b_k x + c_k y`` (a plane in the scene), so its left -
 
 - background: a slanted plane, ``d = background_disparity`` at the top edge rising by
   ``ground_slope`` px per row (a ground plane seen by a driving rig), plus a small random tilt in x;
+  with ``background_max`` / ``slope_min`` each pair draws its top-row disparity and slope from those
+  ranges and tilts either way, so that a network cannot learn the ground plane as a function of the
+  pixel's position instead of matching it (a fixed ramp is what a network trained on it predicts on
+  real pairs: docs/stereo.md);
 - foreground: fronto-parallel layers, disparities drawn uniformly in ``[min_gap + (the largest
   background disparity), max_disparity]`` and sorted, so a nearer layer is always in front (larger
   disparity) and every depth edge is at least ``min_gap`` px.
@@ -53,6 +57,12 @@ class StereoSyntheticConfig:
     ground_slope: float = field_with(0.04, bounds=(0.0, None),
                                      help="background disparity gained per row (a ground plane)")
     tilt: float = field_with(0.01, bounds=(0.0, 0.2), help="largest background disparity change per column")
+    background_max: Optional[float] = field_with(
+        None, bounds=(0.0, None), help="draw each pair's top-row disparity from [background_disparity, "
+                                       "background_max] (null: always background_disparity)")
+    slope_min: Optional[float] = field_with(
+        None, bounds=(0.0, None), help="draw each pair's ground slope from [slope_min, ground_slope] "
+                                       "(null: always ground_slope)")
     max_disparity: float = field_with(16.0, bounds=(0.0, None), help="nearest foreground layer, at most")
     min_gap: float = field_with(2.0, bounds=(0.0, None),
                                 help="foreground layers are at least this much nearer than the background")
@@ -63,8 +73,20 @@ class StereoSyntheticConfig:
                                     help="right view's brightness gain in [1 - g, 1 + g] (camera mismatch)")
     seed: int = 0
 
+    @property
+    def varied_background(self) -> bool:
+        """Whether each pair draws its own ground plane (``background_max`` or ``slope_min`` set)."""
+        return self.background_max is not None or self.slope_min is not None
+
     def validate(self) -> None:
-        far = self.background_disparity + self.ground_slope * (self.height - 1) + self.tilt * (self.width - 1)
+        if self.background_max is not None and self.background_max < self.background_disparity:
+            raise ConfigError(f"background_max: {self.background_max} is below background_disparity "
+                              f"{self.background_disparity}; it is the top of the range drawn from")
+        if self.slope_min is not None and self.slope_min > self.ground_slope:
+            raise ConfigError(f"slope_min: {self.slope_min} is above ground_slope {self.ground_slope}; "
+                              f"it is the bottom of the range drawn from")
+        top = self.background_disparity if self.background_max is None else self.background_max
+        far = top + self.ground_slope * (self.height - 1) + self.tilt * (self.width - 1)
         if self.layers and far + self.min_gap > self.max_disparity:
             raise ConfigError(
                 f"max_disparity: {self.max_disparity} leaves no room for foreground layers: the background "
@@ -95,8 +117,18 @@ def _plane_layer(kind: str, params: tuple, a: float, b: float, c: float) -> _Lay
 def _make_layers(cfg: StereoSyntheticConfig, rng: np.random.Generator) -> list[_Layer]:
     h, w = cfg.height, cfg.width
     tilt = rng.uniform(0.0, cfg.tilt)
-    background = _plane_layer("background", (), cfg.background_disparity, tilt, cfg.ground_slope)
-    far = cfg.background_disparity + cfg.ground_slope * (h - 1) + tilt * (w - 1)
+    top, slope, rising_left = cfg.background_disparity, cfg.ground_slope, False
+    if cfg.varied_background:   # drawn only then: the pairs of configs without them are unchanged
+        if cfg.background_max is not None:
+            top = rng.uniform(cfg.background_disparity, cfg.background_max)
+        if cfg.slope_min is not None:
+            slope = rng.uniform(cfg.slope_min, cfg.ground_slope)
+        rising_left = bool(rng.random() < 0.5)
+    if rising_left:             # the plane tilts the other way: highest at the left edge
+        background = _plane_layer("background", (), top + tilt * (w - 1), -tilt, slope)
+    else:
+        background = _plane_layer("background", (), top, tilt, slope)
+    far = top + slope * (h - 1) + tilt * (w - 1)
     near = np.sort(rng.uniform(far + cfg.min_gap, cfg.max_disparity, cfg.layers))   # back to front
     # the flow generator's shapes (its motions, also drawn, are replaced by the layers' disparities)
     shapes = flow_synthetic._make_layers(flow_synthetic.SyntheticConfig(height=h, width=w, layers=cfg.layers),

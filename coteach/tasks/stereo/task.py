@@ -3,8 +3,9 @@
 Config sections owned by this task: ``model`` (:class:`~coteach.tasks.stereo.model.StereoModelConfig`),
 ``loss`` (:class:`~coteach.tasks.stereo.losses.StereoLossConfig`), ``data``
 (:class:`~coteach.tasks.stereo.dataset.StereoDataConfig`), ``optim`` (:class:`~coteach.tasks.torch_peer.OptimConfig`).
-Wire format: batch ``left``/``right`` uint8 ``[B,H,W,3]``; no theta (no augmentation: stereo has no
-self-supervision term yet, so ``schedule.lambda2_max`` must be 0); teaching maps ``occ_left``,
+Wire format: batch ``left``/``right`` uint8 ``[B,H,W,3]``; theta ``box`` f32 ``[B,4]`` (the
+self-supervision crop, :mod:`coteach.tasks.stereo.augment`) only when ``schedule.lambda2_max > 0``, else
+none (the wire of a run without self-supervision is unchanged); teaching maps ``occ_left``,
 ``occ_right`` as described in :mod:`coteach.tasks.stereo.peer`. Every topology (pair, ring, mean, self)
 works as for flow: the runtime routes the maps, the task never sees the topology.
 """
@@ -18,6 +19,7 @@ from coteach.runtime.config import ConfigError
 from coteach.runtime.run_config import RunConfig
 from coteach.runtime.schedule import StepPlan
 from coteach.runtime.task import Arrays, ArraySpec
+from coteach.tasks.stereo import augment
 from coteach.tasks.stereo.dataset import StereoDataConfig, TrainingStereoPairs
 from coteach.tasks.stereo.losses import StereoLossConfig
 from coteach.tasks.stereo.model import StereoModelConfig
@@ -34,9 +36,6 @@ class StereoConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
 
     def check_with_run(self, run: RunConfig) -> None:
-        if run.schedule.lambda2_max > 0:
-            raise ConfigError(f"schedule.lambda2_max: {run.schedule.lambda2_max} asks for self-supervision, which "
-                              f"the stereo task does not have yet (docs/stereo.md); set schedule.lambda2_max: 0")
         multiple = self.model.multiple
         h, w = self.data.size
         if h % multiple or w % multiple:
@@ -52,6 +51,7 @@ class StereoTask:
     scalars = (Scalar("loss", "loss", label="loss"),
                Scalar("loss_ph", "ph", part=True, label="photometric (loss_ph)"),
                Scalar("loss_sm", "sm", part=True, label="smoothness (loss_sm)"),
+               Scalar("loss_ss", "ss", part=True, label="self-supervision (loss_ss)"),
                *TEACHING_SCALARS)
 
     def __init__(self, cfg: StereoConfig, run: RunConfig):
@@ -71,11 +71,18 @@ class StereoTask:
         shape = (batch_size, *self.cfg.data.size, 3)
         return {"left": ArraySpec("uint8", shape), "right": ArraySpec("uint8", shape)}
 
+    @property
+    def self_supervised(self) -> bool:
+        """Whether the schedule ever turns the self-supervision term on (then theta carries its crops)."""
+        return self.run.schedule.lambda2_max > 0
+
     def draw_theta(self, rng: np.random.Generator, batch_size: int) -> Arrays:
-        return {}
+        if not self.self_supervised:
+            return {}
+        return {"box": augment.draw_boxes(rng, batch_size, self.cfg.loss.ss_zoom_max)}
 
     def theta_spec(self, batch_size: int) -> dict[str, ArraySpec]:
-        return {}
+        return augment.theta_spec(batch_size) if self.self_supervised else {}
 
     def exchange_spec(self, batch_size: int, plan: StepPlan) -> dict[str, ArraySpec]:
         h, w = self.cfg.data.size
