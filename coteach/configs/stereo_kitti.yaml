@@ -2,9 +2,9 @@
 # a 1-D cost volume) co-teaching (pair), unsupervised, on a CPU, for KITTI-like street scenes.
 #   coteach launch --config configs/stereo_kitti.yaml --run-dir runs/stereo_kitti
 #   python benchmarks/ship_default.py runs/stereo_kitti/stage2-large --task stereo --every-checkpoint --average 4
-# Stage 1 (128x256, disparities to 48 px, one fixed ground ramp) and stage 2 (192x384, each pair its own
-# ground plane: top row 0.5-20 px, slope 0-0.3 px per row, tilted either way, nearer shapes to 100 px:
-# KITTI's range at its full resolution, where inference runs) train on synthetic
+# Stage 1 (128x256, disparities to 48 px; 200 steps) and stage 2 (192x384, nearer shapes to 100 px: KITTI's
+# range at its full resolution, where inference runs; 300 steps), each pair its own ground plane (top row,
+# slope and tilt drawn: a fixed ramp is learned as a function of the row, docs/stereo.md), train on synthetic
 # pairs textured from real frames (texture_root: KITTI and DAVIS frames, never an evaluation image), half
 # of them grey (KITTI 2012's cameras), the right view's gain jittered. Stage 3 (kitti) fine-tunes on real
 # rectified pairs without labels: KITTI's multi-view frames (data.frames), frames 09-12 around the GT
@@ -37,13 +37,13 @@ data:
   samples: 100000
 stages:
   - name: small
-    schedule: {epochs: 3, epoch_size: 100, lr: 0.0004, lr_decay: 1.0}
+    schedule: {epochs: 2, epoch_size: 100, lr: 0.0004, lr_decay: 1.0}
     data:
-      synthetic: {height: 128, width: 256, layers: 3, background_disparity: 1.0, ground_slope: 0.15,
-                  tilt: 0.01, max_disparity: 48.0, texture: images, texture_root: ../shared/data/frames,
-                  grey_fraction: 0.5, gain_jitter: 0.1, seed: 1}
+      synthetic: {height: 128, width: 256, layers: 3, background_disparity: 0.5, background_max: 10.0,
+                  ground_slope: 0.15, slope_min: 0.0, tilt: 0.02, max_disparity: 48.0, texture: images,
+                  texture_root: ../shared/data/frames, grey_fraction: 0.5, gain_jitter: 0.1, seed: 1}
   - name: large
-    schedule: {epochs: 5, epoch_size: 100, lr: 0.0002, lr_decay: 0.9}
+    schedule: {epochs: 3, epoch_size: 100, lr: 0.0002, lr_decay: 0.9}
     data:
       synthetic: {height: 192, width: 384, layers: 3, background_disparity: 0.5, background_max: 20.0,
                   ground_slope: 0.3, slope_min: 0.0, tilt: 0.02, max_disparity: 100.0, texture: images,

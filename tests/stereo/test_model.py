@@ -114,3 +114,41 @@ def test_gradients_reach_every_trained_part_through_the_unsupervised_loss():
         assert any(n.startswith(prefix) for n, p in net.named_parameters() if p.grad is not None
                    and p.grad.abs().sum() > 0), prefix
     assert all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
+
+
+def _finest_costs(model: AMStereo, disparity: float) -> torch.Tensor:
+    """The mean cost by disparity channel at the finest decoded level, for a textured plane shifted by
+    ``disparity`` px (no foreground)."""
+    import coteach.tasks.stereo.model as stereo_model
+
+    cfg = StereoSyntheticConfig(height=64, width=128, layers=0, tilt=0.0, ground_slope=0.0,
+                                background_disparity=disparity, max_disparity=16.0)
+    pair = make_stereo_sample(cfg, 5)
+    costs = []
+    real = stereo_model.correlation_1d
+    try:
+        stereo_model.correlation_1d = lambda a, b, r: costs.append(real(a, b, r)) or costs[-1]
+        with torch.no_grad():
+            model(torch.from_numpy(pair.left).permute(2, 0, 1)[None].float() / 255,
+                  torch.from_numpy(pair.right).permute(2, 0, 1)[None].float() / 255, with_right=False)
+    finally:
+        stereo_model.correlation_1d = real
+    return costs[-1][0, :, 2:-2, 4:-4].mean(dim=(1, 2))
+
+
+def test_centred_channels_make_the_initial_cost_volume_tell_disparities_apart():
+    """With one mean per sample (AMFlow's normalisation) every pixel's feature vector is nearly the same
+    and the cosine is ~1 at every disparity, so a network sees no match (it learned the disparity as a
+    function of the row instead, docs/stereo.md); centring each channel makes the initial cost informative."""
+    torch.manual_seed(0)
+    cfg = StereoModelConfig(fmm=False, cmm=False, context=False, channels=(16, 32, 48, 64),
+                            decoder_channels=(32, 32, 24, 16, 8))
+    centred = AMStereo(cfg).eval()
+    per_sample = AMStereo(StereoModelConfig(**{**cfg.__dict__, "center_channels": False})).eval()
+    per_sample.load_state_dict(centred.state_dict())
+    spread = lambda c: float(c.max() - c.min())  # noqa: E731
+    for d in (2.0, 10.0):
+        assert spread(_finest_costs(per_sample, d)) < 0.1      # ~1 everywhere: no match to read
+        assert spread(_finest_costs(centred, d)) > 0.3
+    # and the centred cost peaks where the (1/4-scale) shift is: 2 px -> 0.5, 10 px -> 2.5 at level 2
+    assert int(_finest_costs(centred, 10.0).argmax()) - 4 > int(_finest_costs(centred, 2.0).argmax()) - 4

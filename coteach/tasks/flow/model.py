@@ -293,17 +293,24 @@ class CostModulation(nn.Module):
 
 
 # ------------------------------------------------------------------------------------------- AMFlow
-def normalize_pair(f1: Tensor, f2: Tensor, eps: float = 1e-6) -> tuple[Tensor, Tensor]:
+def normalize_pair(f1: Tensor, f2: Tensor, eps: float = 1e-6, per_channel: bool = False) -> tuple[Tensor, Tensor]:
     """UFlow's ``normalize_features`` for one pair of feature maps ``[B, C, h, w]``.
 
-    Subtracts the mean over (C, h, w) of both maps together (per sample), then scales every pixel's
+    Subtracts the mean over (C, h, w) of both maps together (per sample; with ``per_channel``, each
+    channel's own mean over (h, w), see below), then scales every pixel's
     feature vector to norm ``sqrt(C)``, so that :func:`correlation` (a mean over channels) is the
     cosine similarity in [-1, 1]. With PyTorch's default initialisation the raw features are
     small and mostly a shared positive offset, so the raw cost varies by ~1e-4 across displacements
     and the decoder cannot read the match from it until the features have grown (hundreds of steps
     of plateau); the normalised cost is informative from the first step.
+
+    ``per_channel``: one scalar mean leaves each channel's own offset in place, so every pixel's vector is
+    nearly the same and the cosine is ~1 at every displacement (measured on an initial AMStereo: 0.99 -
+    1.0 across the 9 disparities of every level); centring each channel removes it. The stereo task uses
+    it (docs/stereo.md); AMFlow keeps the per-sample mean its shipped weights were trained with.
     """
-    mean = 0.5 * (f1.mean(dim=(1, 2, 3), keepdim=True) + f2.mean(dim=(1, 2, 3), keepdim=True))
+    dims = (2, 3) if per_channel else (1, 2, 3)
+    mean = 0.5 * (f1.mean(dim=dims, keepdim=True) + f2.mean(dim=dims, keepdim=True))
     scale = f1.shape[1] ** 0.5
     a, b = f1 - mean, f2 - mean
     a = a * (scale / (a.norm(dim=1, keepdim=True) + eps))

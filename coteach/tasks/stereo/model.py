@@ -60,11 +60,14 @@ class StereoModelConfig:
     decoder_channels: tuple[int, ...] = field_with((128, 128, 96, 64, 32), bounds=(1, 4096))
     context: bool = field_with(True, help="dilated context network")
     normalize_features: bool = field_with(True, help="centre and L2-normalise features before the cost")
+    center_channels: bool = field_with(True, help="centre each feature channel on its own mean (else one mean "
+                                                  "per sample, as AMFlow): docs/stereo.md")
     output_level: int = field_with(2, bounds=(1, 16), help="finest decoded level (2 = 1/4 resolution)")
 
     def flow_config(self) -> ModelConfig:
         """The AMFlow config with the same shape (for its validation and level arithmetic)."""
-        return ModelConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+        return ModelConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                              if f.name != "center_channels"})
 
     @property
     def decoded_levels(self) -> list[int]:
@@ -246,7 +249,7 @@ class AMStereo(nn.Module):
         disp: Tensor | None = None
         for level in cfg.decoded_levels:
             x1, x2 = feats1[level - 1], feats2[level - 1]
-            c1, c2 = normalize_pair(x1, x2) if cfg.normalize_features else (x1, x2)
+            c1, c2 = normalize_pair(x1, x2, per_channel=cfg.center_channels) if cfg.normalize_features else (x1, x2)
             if disp is None:
                 disp = channels_last(x1.new_zeros(x1.shape[0], 1, x1.shape[2], x1.shape[3]))
                 x2_warped = c2
