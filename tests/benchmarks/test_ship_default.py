@@ -129,3 +129,33 @@ def test_small_motion_scores_on_a_second_set_and_chooses_by_the_mean_ratio_to_ze
     recipe = json.loads((folder / "recipe.json").read_text())
     assert recipe["peer"] == 1 and recipe["small_motion_aepe"] == epe["small"]
     assert "zero-flow AEPE" in recipe["selected_by"] and recipe["zero_flow_aepe"] == v.zero
+
+
+@pytest.mark.timeout(900)
+def test_a_stereo_run_ships_through_the_stereo_task_s_tools(tmp_path, monkeypatch):
+    """The run's config names the task: a stereo run is scored by EPE on its own held-out synthetic pairs
+    and written as a stereo default-weights folder that the stereo task loads; with no stereo weights
+    installed, --against-default has nothing to beat."""
+    from coteach.tasks.stereo.trained import load_default as load_stereo_default
+
+    run = tmp_path / "stereo"
+    sets = ["model.channels=[8,16,24]", "data.synthetic.height=32", "data.synthetic.width=48",
+            "data.synthetic.max_disparity=8.0", "data.synthetic.layers=2", "batch_size=2",
+            "schedule.epochs=1", "schedule.epoch_size=2", "runtime.checkpoint_every=1"]
+    p = subprocess.run([sys.executable, "-m", "launcher.cli", "launch", "--config", "configs/stereo_demo.yaml",
+                        "--runtime", "local", "--run-dir", str(run), "--no-live",
+                        *[a for s in sets for a in ("--set", s)]], cwd=ROOT, capture_output=True, text=True,
+                       timeout=600)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    folder = tmp_path / "weights"
+    monkeypatch.setattr("coteach.tasks.stereo.trained.DEFAULT_DIR", tmp_path / "none_installed")
+    assert ship_default.main([str(run), "--out", str(folder), "--val-samples", "2", "--every-checkpoint",
+                              "--against-default"]) == 0
+    recipe = json.loads((folder / "recipe.json").read_text())
+    assert sorted(recipe["validation_epe_by_step"]) == ["1", "2"] and "lowest EPE" in recipe["selected_by"]
+    shipped = load_stereo_default(folder=folder)
+    chosen = Manifest.from_json((step_dir(run, recipe["step"]) / "manifest.json").read_text(), "m").load_peer(
+        run, recipe["peer"])["model"]
+    assert all(torch.equal(shipped.model.state_dict()[k], v) for k, v in chosen.items())
+    with pytest.raises(SystemExit, match="--small-motion scales the flow generator's motions"):
+        ship_default.main([str(run), "--out", str(folder), "--small-motion", "0.5"])
