@@ -141,3 +141,25 @@ def test_a_short_co_teaching_run_lowers_held_out_epe_well_below_zero_disparity(t
     for rank, (a, b) in enumerate(zip(start, end)):
         assert b <= 0.7 * zero, f"peer {rank}: EPE {b:.3f} after 20 steps, zero disparity {zero:.3f}"
         assert b <= 0.7 * a, f"peer {rank}: EPE {b:.3f} after 20 steps, {a:.3f} at step 0"
+
+
+def test_the_shipped_stereo_recipes_load():
+    """configs/stereo_kitti.yaml (the default stereo weights' recipe) and configs/stereo_study.yaml."""
+    from coteach.config import load_stages
+    from coteach.data.paths import data_root
+
+    stages = load_stages(str(ROOT / "configs" / "stereo_kitti.yaml"))
+    assert [s.name for s in stages] == ["small", "large", "kitti"]
+    small, large, kitti = (s.config.task_config for s in stages)
+    assert small.data.synthetic.varied_background and large.data.synthetic.varied_background
+    assert large.data.size == (192, 384) and large.model.center_channels
+    assert kitti.data.kind == "kitti2012-stereo" and not set(kitti.data.frames) & {9, 10, 11, 12}
+    assert stages[2].config.run.schedule.lambda2_max > 0
+    study = load_config(str(ROOT / "configs" / "stereo_study.yaml"))
+    assert study.task == "stereo" and study.task_config.data.synthetic.varied_background
+    if not (data_root() / "kitti2012" / "training" / "image_1").is_dir():
+        pytest.skip(f"no KITTI 2012 stereo frames under {data_root()}: the kitti stage's data is not built")
+    task = stages[2].config.entry.build(kitti, stages[2].config.run)
+    assert task.dataset_size() >= 1
+    batch = task.make_batch([0], np.random.default_rng(0))
+    assert batch["left"].shape == (1, 192, 384, 3)
