@@ -159,7 +159,7 @@ class LocalRuntime:
         try:
             run_steps(_InProcessSteps(self), self.source, self.run.schedule, start, end,
                       checkpoint_every=self.run.runtime.checkpoint_every, log=log, observer=self.observer,
-                      progress=result, stop_requested=lambda: self._stop_requested)
+                      progress=result, stop_requested=lambda: self._stop_requested, prefetch=False)
             result.checkpoint = self.checkpoint(result.steps_done)
         finally:
             if previous is not None:

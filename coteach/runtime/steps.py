@@ -73,14 +73,32 @@ class StepProgress(Protocol):
 
 def run_steps(backend: StepBackend, source: StepSource, schedule: ScheduleConfig, first: int, end: int, *,
               checkpoint_every: int, log: MetricsLog, observer: StepLoopObserver, progress: StepProgress,
-              stop_requested: Callable[[], bool]) -> None:
+              stop_requested: Callable[[], bool], prefetch: bool = True) -> None:
     """Run steps ``first .. end - 1``; ``progress`` follows each step (it is what a fault leaves behind).
 
     The loop does not write the final checkpoint: the runtime does, after it (a fault ends the loop by an
     exception, and what happens then is the runtime's: a restart, or a failed run).
+
+    ``prefetch``: prepare step k + 1's inputs in a thread while step k runs (the coordinator, whose peers
+    are other processes). The local runtime passes False and computes each step's inputs when the step
+    starts, as it always did: there the task's data code would otherwise run beside the peers' compute in
+    one process, sharing its cores and whatever global state the two touch.
     """
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="coteach-prefetch")
-    future: Future[StepInputs] | None = pool.submit(source.inputs, first) if first < end else None
+    if not prefetch:
+        pool.shutdown()
+
+        class _Now:   # the inputs, computed when the step asks for them (in this thread)
+            def __init__(self, step: int):
+                self.step = step
+
+            def result(self) -> StepInputs:
+                return source.inputs(self.step)
+
+        submit = lambda step: _Now(step)  # noqa: E731
+    else:
+        submit = lambda step: pool.submit(source.inputs, step)  # noqa: E731
+    future = submit(first) if first < end else None
     try:
         for step in range(first, end):
             if stop_requested():
@@ -93,7 +111,7 @@ def run_steps(backend: StepBackend, source: StepSource, schedule: ScheduleConfig
             backend.begin(plan, inputs)
             # prefetch only once the step is handed out: a prefetch started before a broadcast holds the
             # GIL and delays it
-            future = pool.submit(source.inputs, step + 1) if step + 1 < end else None
+            future = submit(step + 1) if step + 1 < end else None
             outcomes = backend.complete(plan)
             records = [step_record(plan, rank, o.scalars, o.compute_s) for rank, o in enumerate(outcomes)]
             log.write(records)
