@@ -21,7 +21,7 @@ runtime equal the local one step for step.
 """
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Protocol, Sequence
@@ -84,21 +84,8 @@ def run_steps(backend: StepBackend, source: StepSource, schedule: ScheduleConfig
     starts, as it always did: there the task's data code would otherwise run beside the peers' compute in
     one process, sharing its cores and whatever global state the two touch.
     """
-    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="coteach-prefetch")
-    if not prefetch:
-        pool.shutdown()
-
-        class _Now:   # the inputs, computed when the step asks for them (in this thread)
-            def __init__(self, step: int):
-                self.step = step
-
-            def result(self) -> StepInputs:
-                return source.inputs(self.step)
-
-        submit = lambda step: _Now(step)  # noqa: E731
-    else:
-        submit = lambda step: pool.submit(source.inputs, step)  # noqa: E731
-    future = submit(first) if first < end else None
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="coteach-prefetch") if prefetch else None
+    future: Future[StepInputs] | None = pool.submit(source.inputs, first) if pool and first < end else None
     try:
         for step in range(first, end):
             if stop_requested():
@@ -106,12 +93,11 @@ def run_steps(backend: StepBackend, source: StepSource, schedule: ScheduleConfig
                 observer.on_event(RunEvent.of(EventKind.INTERRUPTED, step=step))
                 return
             plan = plan_step(schedule, step)
-            assert future is not None
-            inputs = future.result()
+            inputs = future.result() if future is not None else source.inputs(step)
             backend.begin(plan, inputs)
             # prefetch only once the step is handed out: a prefetch started before a broadcast holds the
             # GIL and delays it
-            future = submit(step + 1) if step + 1 < end else None
+            future = pool.submit(source.inputs, step + 1) if pool and step + 1 < end else None
             outcomes = backend.complete(plan)
             records = [step_record(plan, rank, o.scalars, o.compute_s) for rank, o in enumerate(outcomes)]
             log.write(records)
@@ -122,7 +108,8 @@ def run_steps(backend: StepBackend, source: StepSource, schedule: ScheduleConfig
             if checkpoint_every and (step + 1) % checkpoint_every == 0 and step + 1 < end:
                 progress.checkpoint = backend.checkpoint(step + 1)
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 def newest_commit(run_dir: Path, step: int) -> tuple[bool, Path | None]:

@@ -54,7 +54,7 @@ class Recorder:
         return self.stop_at is not None and any(c[:2] == ("complete", self.stop_at - 1) for c in self.calls)
 
 
-def _loop(tmp_path, first, end, every, stop_at=None):
+def _loop(tmp_path, first, end, every, stop_at=None, prefetch=True):
     run = toy_run()
     source = StepSource(toy_task(run), run.seed, run.batch_size, run.schedule.epoch_size)
     rec = Recorder(source, stop_at)
@@ -62,7 +62,7 @@ def _loop(tmp_path, first, end, every, stop_at=None):
     log = MetricsLog(tmp_path)
     try:
         run_steps(rec, source, run.schedule, first, end, checkpoint_every=every, log=log, observer=rec,
-                  progress=progress, stop_requested=rec.stop)
+                  progress=progress, stop_requested=rec.stop, prefetch=prefetch)
     finally:
         log.close()
     return rec.calls, progress
@@ -86,6 +86,15 @@ def test_each_step_begins_before_the_next_inputs_are_prepared_and_checkpoints_fa
     recs = read_metrics(tmp_path / "metrics.jsonl")
     assert [(r["step"], r["peer"]) for r in recs] == [(s, p) for s in range(2, 7) for p in (0, 1)]
     assert all(r["step_time_s"] == 0.5 for r in recs)
+
+
+def test_without_prefetch_each_step_s_inputs_are_made_when_it_starts(tmp_path):
+    """The local runtime's order: step k's inputs after step k - 1 is complete, then step k."""
+    calls, progress = _loop(tmp_path, 2, 5, every=0, prefetch=False)
+    assert [c[:2] for c in calls if c[0] in ("inputs", "begin", "complete")] == [
+        ("inputs", 2), ("begin", 2), ("complete", 2), ("inputs", 3), ("begin", 3), ("complete", 3),
+        ("inputs", 4), ("begin", 4), ("complete", 4)]
+    assert progress.steps_done == 5
 
 
 def test_a_stop_request_ends_the_loop_before_the_next_step(tmp_path):
