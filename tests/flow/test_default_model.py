@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -17,7 +16,6 @@ from coteach.tasks.flow.default_model import DEFAULT_DIR, load_default
 from coteach.tasks.flow.inference import predict_flow
 from coteach.tasks.flow.peer import images_to_tensor
 from coteach.tasks.flow.trained import load_trained
-from coteach.runtime.checkpoint import CheckpointError
 
 ROOT = Path(__file__).resolve().parents[2]
 DATA = Path(os.environ.get("COTEACH_DATA", ROOT.parent / "shared" / "data"))
@@ -87,17 +85,6 @@ def test_the_terminal_preview_draws_both_images_in_colour():
     assert out.count("\u2580") == 2 * 10 * 2                  # 2 images x 10 columns x 2 rows of blocks
     assert "255;0;0" in out and "0;0;255" in out
 
-
-def test_altered_default_weights_are_refused(tmp_path):
-    folder = tmp_path / "weights"
-    shutil.copytree(DEFAULT_DIR, folder)
-    data = bytearray((folder / "weights.pt").read_bytes())
-    data[-100] ^= 0xFF
-    (folder / "weights.pt").write_bytes(bytes(data))
-    with pytest.raises(CheckpointError, match="sha256"):
-        load_default(folder=folder)
-    with pytest.raises(CheckpointError, match="no default weights in this install"):
-        load_default(folder=tmp_path / "none")
 
 
 def test_infer_example_shows_the_default_model_s_flow(tmp_path):

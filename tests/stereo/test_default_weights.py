@@ -1,19 +1,16 @@
 """The default stereo weights shipped in the package (coteach/tasks/stereo/default_weights): small, with
-their recipe, the full AMStereo, checked before loading, and a disparity on a real pair."""
+their recipe, the full AMStereo, and a disparity on a real pair (an altered file: tests/tasks/test_default_weights.py)."""
 from __future__ import annotations
 
 import json
 import os
-import shutil
 from pathlib import Path
 
 import numpy as np
-import pytest
 
-from coteach.runtime.checkpoint import CheckpointError
 from coteach.tasks.stereo.peer import predict_disparity
 from coteach.tasks.stereo.synthetic import StereoSyntheticConfig, make_stereo_sample
-from coteach.tasks.stereo.trained import DEFAULT_DIR, load_default, load_trained_stereo
+from coteach.tasks.stereo.trained import DEFAULT_DIR, load_trained_stereo
 
 ROOT = Path(__file__).resolve().parents[2]
 DATA = Path(os.environ.get("COTEACH_DATA", ROOT.parent / "shared" / "data"))
@@ -51,15 +48,3 @@ def test_the_default_stereo_weights_give_a_disparity_on_a_real_pair():
     d = predict_disparity(trained.model, left, right)
     assert d.shape == left.shape[:2] and np.isfinite(d).all()
     assert np.abs(d - gt)[valid].mean() < 0.5 * np.abs(gt)[valid].mean()
-
-
-def test_altered_default_stereo_weights_are_refused(tmp_path):
-    folder = tmp_path / "weights"
-    shutil.copytree(DEFAULT_DIR, folder)
-    data = bytearray((folder / "weights.pt").read_bytes())
-    data[-100] ^= 0xFF
-    (folder / "weights.pt").write_bytes(bytes(data))
-    with pytest.raises(CheckpointError, match="sha256"):
-        load_default(folder=folder)
-    with pytest.raises(CheckpointError, match="no default stereo weights in this install"):
-        load_default(folder=tmp_path / "none")

@@ -1,0 +1,29 @@
+"""The default-weights folder every task ships (coteach/tasks/default_weights.py): an altered weights
+file is refused before loading, a missing folder is a one-line error naming what to pass."""
+from __future__ import annotations
+
+import shutil
+
+import pytest
+
+from coteach.runtime.checkpoint import CheckpointError
+from coteach.tasks.flow import default_model as flow_default
+from coteach.tasks.stereo import trained as stereo_default
+
+TASKS = {"flow": (flow_default.DEFAULT_DIR, flow_default.load_default, "no default weights in this install"),
+         "stereo": (stereo_default.DEFAULT_DIR, stereo_default.load_default,
+                    "no default stereo weights in this install")}
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_altered_default_weights_are_refused(task, tmp_path):
+    shipped, load_default, missing = TASKS[task]
+    folder = tmp_path / "weights"
+    shutil.copytree(shipped, folder)
+    data = bytearray((folder / "weights.pt").read_bytes())
+    data[-100] ^= 0xFF
+    (folder / "weights.pt").write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="sha256"):
+        load_default(folder=folder)
+    with pytest.raises(CheckpointError, match=missing):
+        load_default(folder=tmp_path / "none")
