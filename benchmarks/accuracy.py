@@ -28,6 +28,11 @@ ring3           3 networks, i taught by i+1
 mean3           3 networks, each taught by the mean of the others' maps
 ==============  =====================================================================
 
+With ``--seeds 1 2`` every variant trains once per run seed (``--set seed=S``: other network
+initialisations and batch order, the same pairs) into ``OUT/VARIANT-sS``, all variants of one seed before
+the next seed; a figure is then the mean over all the variant's networks and, beside it, the range of the
+per-seed means, which the targets' verdicts take into account.
+
 A variant whose run folder already holds a checkpoint at the full budget is not retrained (delete the
 folder to retrain), so an interrupted study can be rerun to finish. ``benchmarks/ship_default.py RUN``
 makes default weights of a run's best network on its synthetic validation set (never chosen on the
@@ -100,6 +105,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--config", default="configs/accuracy.yaml")
     p.add_argument("--steps", type=int, default=400, help="training steps per variant (the budget)")
     p.add_argument("--epochs", type=int, help="schedule.epochs (default: the config's)")
+    p.add_argument("--seeds", type=int, nargs="+", metavar="SEED",
+                   help="train every variant once per run seed (network initialisations and batch order; "
+                        "the pairs stay the config's), each in OUT/VARIANT-sSEED; figures are then the mean "
+                        "and the range of the per-seed means (default: the config's seed, OUT/VARIANT)")
     p.add_argument("--out", default="runs/accuracy", help="folder for the run folders and the JSON")
     p.add_argument("--variants", default=",".join(v.name for v in VARIANTS), help="comma-separated subset")
     p.add_argument("--datasets", default=",".join(DATASETS), help="comma-separated subset of " + ",".join(DATASETS))
@@ -130,8 +139,10 @@ def schedule_overrides(args: argparse.Namespace) -> list[str]:
     return [f"schedule.epochs={epochs}", f"schedule.epoch_size={args.steps // epochs}"]
 
 
-def launch_command(args: argparse.Namespace, variant: Variant, run_dir: Path) -> list[str]:
+def launch_command(args: argparse.Namespace, variant: Variant, run_dir: Path, seed: int | None = None) -> list[str]:
     sets = schedule_overrides(args) + list(variant.overrides) + list(args.overrides)
+    if seed is not None:
+        sets.append(f"seed={seed}")
     cmd = ["coteach", "launch", "--config", args.config, "--runtime", args.runtime,
            "--run-dir", str(run_dir), "--no-live"]
     for s in sets:
@@ -146,27 +157,28 @@ def trained_steps(run_dir: Path) -> int:
         return -1
 
 
-def train(args: argparse.Namespace, variant: Variant, run_dir: Path) -> dict:
-    cmd = launch_command(args, variant, run_dir)
-    wall_file = run_dir.parent / f"{variant.name}.wall_s"
+def train(args: argparse.Namespace, variant: Variant, run_dir: Path, seed: int | None = None) -> dict:
+    cmd = launch_command(args, variant, run_dir, seed)
+    label = run_dir.name
+    wall_file = run_dir.parent / f"{label}.wall_s"
     if trained_steps(run_dir) >= args.steps:
-        print(f"[{variant.name}] already trained: {run_dir}", flush=True)
+        print(f"[{label}] already trained: {run_dir}", flush=True)
         wall = float(wall_file.read_text()) if wall_file.is_file() else None
         return {"command": shlex.join(cmd), "wall_s": wall, "reused": True}
     if run_dir.exists():
         raise SystemExit(f"{run_dir} exists but holds no checkpoint at step {args.steps}: delete it to retrain")
-    print(f"[{variant.name}] {shlex.join(cmd)}", flush=True)
+    print(f"[{label}] {shlex.join(cmd)}", flush=True)
     t0 = time.perf_counter()
-    log = run_dir.parent / f"{variant.name}.log"
+    log = run_dir.parent / f"{label}.log"
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     exe = [sys.executable, "-m", "launcher.cli"] + cmd[1:]
     with open(log, "w", encoding="utf-8") as out:
         rc = subprocess.run(exe, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT).returncode
     if rc != 0:
-        raise SystemExit(f"[{variant.name}] training failed (exit {rc}); see {log}")
+        raise SystemExit(f"[{label}] training failed (exit {rc}); see {log}")
     wall = time.perf_counter() - t0
     wall_file.write_text(f"{wall:.1f}\n")
-    print(f"[{variant.name}] trained in {wall:.0f} s", flush=True)
+    print(f"[{label}] trained in {wall:.0f} s", flush=True)
     return {"command": shlex.join(cmd), "wall_s": round(wall, 1), "reused": False}
 
 
@@ -204,6 +216,22 @@ def mean_over(networks: list[dict], dataset: str, key: str) -> float | None:
     return None if any(v is None for v in values) else float(np.mean(values))
 
 
+def means(networks: list[dict], datasets) -> dict[str, dict]:
+    """``{dataset: {aepe, fl_all, s40_aepe}}``: each the mean over ``networks``."""
+    return {d: {k: mean_over(networks, d, k) for k in ("aepe", "fl_all", "s40_aepe")} for d in datasets}
+
+
+def seed_spread(runs: list[dict], datasets) -> dict[str, dict]:
+    """``{dataset: {key: [lo, hi]}}``: the range of the per-seed means (each seed's networks averaged)."""
+    out = {}
+    for d in datasets:
+        out[d] = {}
+        for k in ("aepe", "fl_all", "s40_aepe"):
+            values = [mean_over(r["networks"], d, k) for r in runs]
+            out[d][k] = None if any(v is None for v in values) else [float(min(values)), float(max(values))]
+    return out
+
+
 def run(args: argparse.Namespace) -> dict:
     import torch
 
@@ -213,19 +241,23 @@ def run(args: argparse.Namespace) -> dict:
                      "runtime": args.runtime, "machine": f"{platform.processor() or platform.machine()}, "
                      f"{os.cpu_count()} cores", "datasets": {k: len(v) for k, v in datasets.items()},
                      "skipped_datasets": skipped, "variants": {}, "baselines": {}}
-    for variant in args.variant_list:
-        run_dir = out / variant.name
-        info = train(args, variant, run_dir)
-        torch.set_num_threads(args.threads)
-        networks = []
-        for peer in range(variant.peers):
-            predict, _ = model_predictor(str(run_dir), peer)
-            networks.append(score(predict, datasets))
-        results["variants"][variant.name] = {
-            "what": variant.what, **info, "run_dir": str(run_dir), "networks": networks,
-            "mean": {d: {"aepe": mean_over(networks, d, "aepe"), "fl_all": mean_over(networks, d, "fl_all"),
-                         "s40_aepe": mean_over(networks, d, "s40_aepe")}
-                     for d in datasets}}
+    seeds = args.seeds or [None]
+    results["seeds"] = args.seeds
+    # seed-major: every variant has its first seed before any has its second (an early stop still compares)
+    for seed in seeds:
+        for variant in args.variant_list:
+            run_dir = out / (variant.name if seed is None else f"{variant.name}-s{seed}")
+            info = train(args, variant, run_dir, seed)
+            torch.set_num_threads(args.threads)
+            networks = []
+            for peer in range(variant.peers):
+                predict, _ = model_predictor(str(run_dir), peer)
+                networks.append(score(predict, datasets))
+            entry = results["variants"].setdefault(variant.name, {"what": variant.what, "runs": []})
+            entry["runs"].append({"seed": seed, **info, "run_dir": str(run_dir), "networks": networks})
+            summarise_variant(entry, datasets)
+            print(f"[{run_dir.name}] " + "  ".join(f"{DATASET_TITLES[d]} {means(networks, datasets)[d]['aepe']:.3f}"
+                                                   for d in datasets), flush=True)
         print(f"[{variant.name}] " + "  ".join(f"{DATASET_TITLES[d]} {results['variants'][variant.name]['mean'][d]['aepe']:.3f}"
                                                 for d in datasets), flush=True)
     for key, what in BASELINES:
@@ -234,6 +266,18 @@ def run(args: argparse.Namespace) -> dict:
         print(f"[{key}] " + "  ".join(f"{DATASET_TITLES[d]} {scores[d]['aepe']:.3f}" for d in datasets), flush=True)
     results["comparisons"] = comparisons(results)
     return results
+
+
+def summarise_variant(entry: dict, datasets) -> None:
+    """Fill a variant's totals from its ``runs``: every network, their mean, the seeds' range."""
+    runs = entry["runs"]
+    entry["networks"] = [n for r in runs for n in r["networks"]]
+    entry["mean"] = means(entry["networks"], datasets)
+    entry["spread"] = seed_spread(runs, datasets) if len(runs) > 1 else None
+    entry["command"] = runs[0]["command"]
+    walls = [r["wall_s"] for r in runs]
+    entry["wall_s"] = None if any(w is None for w in walls) else round(sum(walls), 1)
+    entry["reused"] = all(r["reused"] for r in runs)
 
 
 def score_default(results: dict, datasets: dict[str, list]) -> None:
@@ -281,27 +325,38 @@ def markdown(results: dict) -> str:
         f"Written by `{results['command']}` (benchmarks/accuracy.py) on {results['machine']}, "
         f"{time.strftime('%Y-%m-%d', time.gmtime())}. Budget: {results['steps']} training steps per variant "
         f"from `{results['config']}`" + (f" with `--set {' '.join(results['overrides'])}`" if results["overrides"] else "")
-        + f", {results['runtime']} runtime; evaluation pairs: "
+        + f", {results['runtime']} runtime"
+        + (f", run seeds {', '.join(map(str, results['seeds']))}" if results.get("seeds") else "")
+        + "; evaluation pairs: "
         + ", ".join(f"{DATASET_TITLES[d]} {n}" for d, n in results["datasets"].items()) + ".",
         "A variant's figure is the mean AEPE over its networks (per-network figures in the JSON); "
-        "lower is better.", ""]
+        "lower is better." + (" In brackets: the range of the per-seed means (each seed's networks averaged)."
+                              if results.get("seeds") and len(results["seeds"]) > 1 else ""), ""]
     head = ["row"] + [f"{DATASET_TITLES[d]} AEPE" for d in ds]
     if "kitti2012" in ds:
         head += ["KITTI 2012 Fl-all", "KITTI 2012 s40+ AEPE"]
     head.append("train wall s")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
 
-    def cells(mean: dict) -> list[str]:
-        c = [f"{mean[d]['aepe']:.3f}" for d in ds]
+    def cells(mean: dict, spread: dict | None = None) -> list[str]:
+        def fig(dataset: str, key: str, fmt) -> str:
+            value = mean[dataset].get(key)   # s40 is absent from studies scored before the bin was added
+            if value is None:
+                return "-"
+            rng = (spread or {}).get(dataset, {}).get(key)
+            return fmt(value) + (f" ({fmt(rng[0])}-{fmt(rng[1])})" if rng else "")
+        c = [fig(d, "aepe", "{:.3f}".format) for d in ds]
         if "kitti2012" in ds:
-            c.append(f"{100 * mean['kitti2012']['fl_all']:.1f} %")
-            s40 = mean["kitti2012"].get("s40_aepe")  # absent from studies scored before the bin was added
-            c.append("-" if s40 is None else f"{s40:.2f}")
+            c.append(fig("kitti2012", "fl_all", lambda x: f"{100 * x:.1f} %"))
+            c.append(fig("kitti2012", "s40_aepe", "{:.2f}".format))
         return c
 
     for name, v in results["variants"].items():
         wall = "-" if v["wall_s"] is None else f"{v['wall_s']:.0f}"
-        lines.append("| " + " | ".join([f"{name} ({len(v['networks'])} nets)"] + cells(v["mean"]) + [wall]) + " |")
+        runs = v.get("runs", [])
+        label = (f"{name} ({len(runs)} seeds x {len(runs[0]['networks'])} nets)" if len(runs) > 1
+                 else f"{name} ({len(v['networks'])} nets)")
+        lines.append("| " + " | ".join([label] + cells(v["mean"], v.get("spread")) + [wall]) + " |")
     if results.get("default_weights"):
         d = results["default_weights"]
         lines.append("| " + " | ".join([f"**{d['what']}**"] + cells(d["mean"]) + ["-"]) + " |")
@@ -318,7 +373,9 @@ def markdown(results: dict) -> str:
     lines += ["", "Targets (issue 6), checked from the figures above:", ""] + targets(results)
     lines += ["", "Commands (each row's training; evaluation by this script):", ""]
     for name, v in results["variants"].items():
-        lines.append(f"- `{name}`: `{v['command']}`")
+        for r in v.get("runs") or [v]:
+            lines.append(f"- `{name}`" + (f" (seed {r['seed']})" if r.get("seed") is not None else "")
+                         + f": `{r['command']}`")
     if results["skipped_datasets"]:
         lines += ["", "Skipped datasets: " + "; ".join(f"{k}: {v}" for k, v in results["skipped_datasets"].items())]
     if results.get("default_weights"):
@@ -338,13 +395,20 @@ def targets(results: dict) -> list[str]:
         spread = max(max(n["synthetic"]["aepe"] for n in x["networks"]) - min(n["synthetic"]["aepe"] for n in x["networks"])
                      for x in (v["pair"], v["self"]))
         gap = v["self"]["mean"]["synthetic"]["aepe"] - v["pair"]["mean"]["synthetic"]["aepe"]
-        out.append(f"- co-teaching beats the single network by >= 5 % on the synthetic validation set: pair/self = "
-                   f"{r:.3f} ({100 * (1 - r):.1f} % better): {mark(r <= 0.95)}; one seed, and the networks of one "
-                   f"variant differ by up to {spread:.3f} AEPE, so the margin of {gap:.3f} is "
-                   + ("within" if gap < spread else "beyond") + " that spread")
+        line = (f"- co-teaching beats the single network by >= 5 % on the synthetic validation set: pair/self = "
+                f"{r:.3f} ({100 * (1 - r):.1f} % better): {mark(r <= 0.95)}")
+        if v["pair"].get("spread") and v["self"].get("spread"):
+            line += "; " + seed_ranges_text(v, "pair", "self")
+        else:
+            line += (f"; one seed, and the networks of one variant differ by up to {spread:.3f} AEPE, so the "
+                     f"margin of {gap:.3f} is " + ("within" if gap < spread else "beyond") + " that spread")
+        out.append(line)
     if "pair" in v and "pair-neither" in v and "synthetic" in results["datasets"]:
         r = v["pair"]["mean"]["synthetic"]["aepe"] / v["pair-neither"]["mean"]["synthetic"]["aepe"]
-        out.append(f"- FMM + CMM beat neither on the synthetic validation set: pair/pair-neither = {r:.3f}: {mark(r < 1)}")
+        line = f"- FMM + CMM beat neither on the synthetic validation set: pair/pair-neither = {r:.3f}: {mark(r < 1)}"
+        if v["pair"].get("spread") and v["pair-neither"].get("spread"):
+            line += "; " + seed_ranges_text(v, "pair", "pair-neither")
+        out.append(line)
     d = results.get("default_weights")
     if not d:
         return out
@@ -362,6 +426,19 @@ def targets(results: dict) -> list[str]:
         out.append(f"- the default weights beat {BASELINE_TITLES[rival]} on {label}: {fmt(ours)} vs {fmt(theirs)}: "
                    f"{mark(ours < theirs)}" + (f" (DIS medium {fmt(aim)})" if aim is not None else ""))
     return out
+
+
+def seed_ranges_text(variants: dict, a: str, b: str) -> str:
+    """Whether the per-seed synthetic means of variants ``a`` and ``b`` overlap, in words."""
+    (a_lo, a_hi), (b_lo, b_hi) = (variants[x]["spread"]["synthetic"]["aepe"] for x in (a, b))
+    seeds = len(variants[a]["runs"])
+    if a_hi < b_lo or b_hi < a_lo:
+        verdict = "the ranges do not overlap: " + (f"{a} is better on every seed" if a_hi < b_lo
+                                                   else f"{b} is better on every seed")
+    else:
+        verdict = "the ranges overlap: the difference is within the spread over seeds"
+    return (f"over {seeds} seeds the per-seed means are {a} {a_lo:.3f}-{a_hi:.3f} and {b} {b_lo:.3f}-{b_hi:.3f}; "
+            + verdict)
 
 
 #: In the Markdown report, everything from this line on is kept when the study is rewritten (the other

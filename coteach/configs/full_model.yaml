@@ -12,6 +12,9 @@
 # ~1.5 s/step, stages 2-4 ~4-6 s/step per pinned core (BENCHMARKS.md). The shipped weights: stage 2 stopped
 # at step 473 of 500, stage 3 run from it (init_from) and stopped at step 555 of 700, stage 4 run from that
 # (all 600 steps); network 1's weights averaged over stage 4's steps 450-600 (the recipe.json beside the weights).
+# Those networks centred their features with one mean per sample (model.center_channels: false, as their
+# recorded config says); a rerun of this recipe centres each channel (the default since 2026-12-18), with
+# which both networks of stage 1 leave the zero-flow plateau within 100 steps (docs/decisions.md).
 task: flow
 seed: 1
 batch_size: 4

@@ -21,7 +21,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from coteach.runtime.checkpoint import CheckpointError, Manifest, read_latest
-from coteach.runtime.config import ConfigError
+from coteach.runtime.config import ConfigError, read_yaml
+from coteach.tasks import TASKS
 
 if TYPE_CHECKING:
     import torch
@@ -122,12 +123,40 @@ def run_config(run_dir: Path, task: str) -> "Config":
     from coteach.config import load_config  # late: coteach.config imports the task registry
 
     try:
-        cfg = load_config(str(run_dir / "config.yaml"))
+        cfg = load_config(str(run_dir / "config.yaml"), recorded_defaults(run_dir / "config.yaml", task))
     except ConfigError as exc:
         raise CheckpointError(f"{run_dir / 'config.yaml'}: cannot rebuild the model ({exc})") from None
     if cfg.task != task:
         raise _wrong_task(run_dir, cfg.task, task)
     return cfg
+
+
+def recorded_defaults(config_path: Path, task: str) -> list[str]:
+    """``--set`` overrides for the settings the task added after ``config_path`` was written.
+
+    A resolved config writes every setting, so one it lacks did not exist when its run trained; the task's
+    config class says what such a run computed (``RECORDED_DEFAULTS``, e.g. flow's per-sample feature
+    centring before ``model.center_channels``). Without this, an older run would be rebuilt with today's
+    default and give another network's output from its weights."""
+    entry = TASKS.get(task)
+    legacy = getattr(entry.config_cls, "RECORDED_DEFAULTS", {}) if entry is not None else {}
+    if not legacy:
+        return []
+    try:
+        written = read_yaml(str(config_path))
+    except ConfigError:
+        return []   # load_config reports what is wrong with the file
+    out = []
+    for key, value in legacy.items():
+        node: Any = written
+        for part in key.split("."):
+            node = node.get(part, _MISSING) if isinstance(node, dict) else _MISSING
+        if node is _MISSING:
+            out.append(f"{key}={str(value).lower() if isinstance(value, bool) else value}")
+    return out
+
+
+_MISSING = object()
 
 
 def load_peer_state(ckpt: str | os.PathLike, peer: int | None, task: str) -> PeerState:

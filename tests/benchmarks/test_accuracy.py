@@ -50,6 +50,25 @@ def test_miniature_accuracy_study_produces_every_row(tmp_path):
     assert rerun["mean"] == results["variants"]["pair"]["mean"] and rerun["reused"]
     assert rerun["wall_s"] == results["variants"]["pair"]["wall_s"]
 
+    # --seeds: every variant once per run seed, the figures a mean with the range of the per-seed means
+    seeded = subprocess.run([sys.executable, "benchmarks/accuracy.py", "--steps", "2", "--epochs", "1",
+                             "--runtime", "local", "--val-samples", "2", "--datasets", "synthetic",
+                             "--variants", "pair,self", "--seeds", "3", "4", "--out", str(tmp_path / "seeded"),
+                             "--markdown", str(tmp_path / "S.md"), *sets],
+                            cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert seeded.returncode == 0, seeded.stdout[-3000:] + seeded.stderr[-3000:]
+    seeded_results = json.loads((tmp_path / "seeded" / "accuracy.json").read_text())
+    for name, v in seeded_results["variants"].items():
+        assert [r["seed"] for r in v["runs"]] == [3, 4]
+        assert all("--set seed=%d" % r["seed"] in r["command"] for r in v["runs"])
+        assert (tmp_path / "seeded" / f"{name}-s4").is_dir()
+        per_seed = [np.mean([n["synthetic"]["aepe"] for n in r["networks"]]) for r in v["runs"]]
+        assert v["spread"]["synthetic"]["aepe"] == [min(per_seed), max(per_seed)]
+        assert np.isclose(v["mean"]["synthetic"]["aepe"], np.mean(per_seed))
+    assert seeded_results["variants"]["pair"]["runs"][0]["networks"] != seeded_results["variants"]["pair"]["runs"][1]["networks"]
+    seeded_table = (tmp_path / "S.md").read_text()
+    assert "| pair (2 seeds x 2 nets) |" in seeded_table and "over 2 seeds the per-seed means" in seeded_table
+
     # benchmarks/ship_default.py picks a run's network on its synthetic validation set; the shipped
     # network loads through the default-weights loader and gives finite flow
     import torch

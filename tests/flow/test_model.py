@@ -233,3 +233,23 @@ def test_predict_flow_any_size():
     # On a size that needs no padding it is the network's full-resolution forward flow.
     a, b = images(b=1)
     torch.testing.assert_close(predict_flow(model, a, b), model(a, b, with_backward=False)[0][0])
+
+
+def test_center_channels_centres_each_feature_channel_before_the_cost():
+    # the same weights: only the centring differs, and it changes the flow (per-channel is the default)
+    assert ModelConfig().center_channels
+    a, b = tiny(), tiny(center_channels=False)
+    b.load_state_dict(a.state_dict())
+    img1, img2 = images()
+    with torch.no_grad():
+        fa, fb = a(img1, img2, with_backward=False), b(img1, img2, with_backward=False)
+    assert not torch.allclose(fa[0][0], fb[0][0])
+    from coteach.tasks.flow.model import normalize_pair
+    offset = torch.linspace(-3.0, 3.0, 8).view(1, 8, 1, 1)   # each channel's own offset
+    x1, x2 = torch.rand(2, 8, 6, 7) + offset, torch.rand(2, 8, 6, 7) + offset
+    c1, c2 = normalize_pair(x1, x2, per_channel=True)
+    # the cosine cost of two unrelated maps is near 1 everywhere with one mean per sample (every
+    # pixel's vector is the shared offset), and spread out with one mean per channel
+    cos = lambda p, q: (p * q).mean(1)  # noqa: E731
+    s1, s2 = normalize_pair(x1, x2)
+    assert cos(s1, s2).mean() > 0.9 > cos(c1, c2).abs().mean()

@@ -118,3 +118,26 @@ def test_the_tasks_live_side_by_side_under_coteach_tasks():
         assert entry.module.startswith(f"coteach.tasks.{name}."), entry.module
         assert (ROOT / "coteach" / "tasks" / name / "__init__.py").is_file()
         assert not (ROOT / "coteach" / name).exists(), f"coteach/{name} is left beside coteach/tasks/{name}"
+
+
+def test_a_run_recorded_before_a_setting_existed_is_rebuilt_as_it_trained(tmp_path):
+    # flow added model.center_channels (default true); a run folder whose resolved config does not
+    # write it trained with one mean per sample, and is rebuilt so
+    import yaml
+
+    from coteach.config import load_config
+    from coteach.tasks.trained import recorded_defaults, run_config
+
+    text = load_config(str(ROOT / "configs" / "demo.yaml")).yaml_text()
+    new, old = tmp_path / "new", tmp_path / "old"
+    for folder in (new, old):
+        folder.mkdir()
+    (new / "config.yaml").write_text(text)
+    data = yaml.safe_load(text)
+    assert data["model"].pop("center_channels") is True
+    (old / "config.yaml").write_text(yaml.safe_dump(data))
+    assert recorded_defaults(new / "config.yaml", "flow") == []
+    assert recorded_defaults(old / "config.yaml", "flow") == ["model.center_channels=false"]
+    assert run_config(new, "flow").task_config.model.center_channels is True
+    assert run_config(old, "flow").task_config.model.center_channels is False
+    assert recorded_defaults(old / "config.yaml", "toy") == []   # a task that declares none

@@ -52,6 +52,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
+from coteach.tasks.flow.conv import Conv2d
 from coteach.tasks.flow.ops import (
     area_downsample,
     correlation,
@@ -91,6 +92,11 @@ class ModelConfig:
     normalize_features: bool = dataclasses.field(
         default=True, metadata={"help": "centre and L2-normalise features before the cost volume "
                                          "(UFlow); makes the cost a cosine similarity"})
+    center_channels: bool = dataclasses.field(
+        default=True, metadata={"help": "centre each feature channel on its own mean before the cost "
+                                        "(false: one mean per sample, UFlow's, which networks trained "
+                                        "before 2026-12-18 use; it leaves a fresh network on the zero-flow "
+                                        "plateau): docs/decisions.md"})
     fmm_self_features: Literal["normalized", "raw"] = dataclasses.field(
         default="normalized", metadata={"help": "features of the FMM's self-correlation: the decoder's "
                                                  "(normalised) ones, or the raw pyramid's (networks trained "
@@ -145,8 +151,8 @@ def channels_last(x: Tensor) -> Tensor:
 def conv(cin: int, cout: int, kernel: int = 3, stride: int = 1, dilation: int = 1,
          act: bool = True) -> nn.Module:
     """``kernel x kernel`` conv with 'same' padding (for stride 1), optionally + LeakyReLU(0.1)."""
-    layer = nn.Conv2d(cin, cout, kernel, stride=stride, dilation=dilation,
-                      padding=((kernel - 1) * dilation) // 2)
+    layer = Conv2d(cin, cout, kernel, stride=stride, dilation=dilation,
+                   padding=((kernel - 1) * dilation) // 2)
     return nn.Sequential(layer, nn.LeakyReLU(LEAKY_SLOPE, inplace=True)) if act else layer
 
 
@@ -240,7 +246,7 @@ class FlowModulation(nn.Module):
             layers.append(conv(cin, width))
             cin = width
         self.hidden = nn.Sequential(*layers)
-        self.head = nn.Conv2d(cin, 2, 3, padding=1)
+        self.head = Conv2d(cin, 2, 3, padding=1)
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
 
@@ -280,7 +286,7 @@ class CostModulation(nn.Module):
         weight = torch.zeros(self.TAPS)
         weight[self.TAPS // 2] = 1.0
         self.weight = nn.Parameter(weight)
-        self.offset_mask = nn.Conv2d(cost_channels, 3 * self.TAPS, 3, padding=1)
+        self.offset_mask = Conv2d(cost_channels, 3 * self.TAPS, 3, padding=1)
         nn.init.zeros_(self.offset_mask.weight)
         nn.init.zeros_(self.offset_mask.bias)
 
@@ -307,7 +313,8 @@ def normalize_pair(f1: Tensor, f2: Tensor, eps: float = 1e-6, per_channel: bool 
     ``per_channel``: one scalar mean leaves each channel's own offset in place, so every pixel's vector is
     nearly the same and the cosine is ~1 at every displacement (measured on an initial AMStereo: 0.99 -
     1.0 across the 9 disparities of every level); centring each channel removes it. The stereo task uses
-    it (docs/stereo.md); AMFlow keeps the per-sample mean its shipped weights were trained with.
+    it (docs/stereo.md), and AMFlow by default (``model.center_channels``; with the per-sample mean a fresh
+    AMFlow stayed on the zero-flow plateau for hundreds of steps, docs/decisions.md).
     """
     dims = (2, 3) if per_channel else (1, 2, 3)
     mean = 0.5 * (f1.mean(dim=dims, keepdim=True) + f2.mean(dim=dims, keepdim=True))
@@ -411,7 +418,8 @@ class AMFlow(nn.Module):
         flow: Tensor | None = None
         for level in cfg.decoded_levels:
             x1, x2 = feats1[level - 1], feats2[level - 1]
-            c1, c2 = normalize_pair(x1, x2) if cfg.normalize_features else (x1, x2)
+            c1, c2 = (normalize_pair(x1, x2, per_channel=cfg.center_channels)
+                      if cfg.normalize_features else (x1, x2))
             if flow is None:  # coarsest level: zero flow, no warp
                 flow = channels_last(x1.new_zeros(x1.shape[0], 2, x1.shape[2], x1.shape[3]))
                 x2_warped = c2

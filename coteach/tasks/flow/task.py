@@ -7,6 +7,7 @@ Wire format: batch ``img1``/``img2`` uint8 ``[B,H,W,3]``; theta as drawn by
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -25,6 +26,10 @@ from coteach.tasks.scalars import TEACHING_SCALARS, Scalar
 
 @dataclass(frozen=True)
 class FlowConfig:
+    #: What a run folder's resolved config.yaml means by a setting it does not write: the setting was
+    #: added after the run, which computed as before it existed (coteach/tasks/trained.py run_config).
+    RECORDED_DEFAULTS: ClassVar[dict[str, object]] = {"model.center_channels": False}
+
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     data: DataConfig = field(default_factory=DataConfig)
