@@ -12,10 +12,6 @@ config's data, then profiles ``--steps`` steps with ``torch.profiler`` and split
 - census (target transforms and the fused census distance), occlusion (range map),
 - the optimiser (Adam), and everything else (element-wise losses, smoothness, copies, ...).
 
-The same steps are also timed with every convolution's weight gradient left to oneDNN
-(``Conv2d.tapwise_weight_grad = False``, coteach/tasks/flow/conv.py) instead of the tap-wise GEMMs, in
-turns with the default, so the two are compared within one run.
-
 The floor is the step's FLOPs (``torch.utils.flop_counter``: convolutions and matrix products,
 forward and backward) at the one-core GEMM rate measured here (a 2048x2048 float32 matmul).
 Prints a table and, last, one JSON line.
@@ -41,7 +37,6 @@ from coteach.config import load_config  # noqa: E402
 from coteach.tasks.flow import losses, model as model_mod, objective as objective_mod, occlusion  # noqa: E402
 from coteach.runtime.sampler import StepSource  # noqa: E402
 from coteach.runtime.schedule import plan_step  # noqa: E402
-from coteach.tasks.flow.conv import Conv2d  # noqa: E402
 
 # forward scopes: (module, attribute) wrapped in record_function(name)
 SCOPES = {
@@ -149,14 +144,11 @@ def main(argv=None) -> int:
                 one_step(inputs)
             walls.append(time.perf_counter() - t0)
     split = categorise(prof, args.steps)
-    # unprofiled wall time per step (the profiler adds overhead), in turns with oneDNN's weight gradient
-    plain, onednn = [], []
+    # unprofiled wall time per step (the profiler adds overhead)
+    plain = []
     for inputs in batches[args.warmup:]:
         plain.append(_time(lambda: one_step(inputs)))
-        Conv2d.tapwise_weight_grad = False
-        onednn.append(_time(lambda: one_step(inputs)))
-        Conv2d.tapwise_weight_grad = True
-    step_s, onednn_s = min(plain), min(onednn)
+    step_s = min(plain)
     counter = FlopCounterMode(display=False)
     with counter:
         one_step(batches[0])
@@ -174,12 +166,11 @@ def main(argv=None) -> int:
         print(f"{name:<20}{t:9.3f}{t / max(split['total'], 1e-9):8.1%}")
     print(f"{'total (profiled)':<20}{split['total']:9.3f}")
     print(f"step wall (unprofiled, best of {args.steps}): {step_s:.3f} s; {3600 / step_s:.0f} steps per core-hour")
-    print(f"the same with oneDNN's weight gradients: {onednn_s:.3f} s (tap-wise / oneDNN = {step_s / onednn_s:.3f})")
     print(f"FLOPs {flops / 1e9:.1f} G at GEMM rate {rate:.1f} GFLOP/s -> floor {floor:.3f} s; "
           f"step / floor = {step_s / floor:.2f}x")
     print(json.dumps({"config": args.config, "set": args.set, "batch": cfg.run.batch_size, "size": [h, w],
                       "parts_s": {k: round(v, 4) for k, v in split.items()}, "step_s": round(step_s, 4),
-                      "steps_per_core_hour": round(3600 / step_s, 1), "step_onednn_weight_grad_s": round(onednn_s, 4), "gflops": round(flops / 1e9, 2),
+                      "steps_per_core_hour": round(3600 / step_s, 1), "gflops": round(flops / 1e9, 2),
                       "gemm_gflops": round(rate, 1), "floor_s": round(floor, 4),
                       "step_over_floor": round(step_s / floor, 3)}))
     return 0

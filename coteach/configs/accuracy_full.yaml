@@ -9,7 +9,7 @@ task: flow
 seed: 1
 batch_size: 4
 schedule:
-  epochs: 3             # R(T) = 1 for the first 10 % of the steps, then 1 - tau = 0.2
+  epochs: 3             # R(T) = 1 in the first epoch, then 1 - tau = 0.2 (T is counted in epochs)
   epoch_size: 100       # benchmarks/accuracy.py sets it from --steps
   tau: 0.8
   lr: 0.0004

@@ -1,5 +1,5 @@
-"""benchmarks/step_profile.py in miniature: it splits a step, times both weight-gradient paths and
-prints the floor as one JSON line."""
+"""benchmarks/step_profile.py in miniature: it splits a step into its parts and prints the floor as one
+JSON line."""
 from __future__ import annotations
 
 import json
@@ -23,7 +23,6 @@ def test_step_profile_in_miniature_prints_every_part_and_the_floor():
     assert out["size"] == [32, 32] and out["batch"] == 1
     assert {"convolutions", "correlation", "deformable filter", "warping", "census", "occlusion",
             "optimiser", "other", "total"} <= set(out["parts_s"])
-    assert out["gflops"] > 0 and out["floor_s"] > 0 and out["step_s"] > 0 and out["step_onednn_weight_grad_s"] > 0
+    assert out["gflops"] > 0 and out["floor_s"] > 0 and out["step_s"] > 0
     # the JSON rounds the floor to 0.1 ms, which at this size is a few per cent of it
     assert abs(out["step_over_floor"] / (out["step_s"] / out["floor_s"]) - 1) < 0.05
-    assert "tap-wise / oneDNN" in p.stdout

@@ -5,9 +5,10 @@ partner's maps, R(T) filtering (R = 1 in epoch 0, then 0.2), second-order smooth
 the run, self-supervision (lambda2 ramping to 0.15) with the augmentation transforms. The network is
 reduced to run in a few minutes: a 2-level AMFlow (decoding 1/4 and 1/2) with a narrow decoder and no
 context network, on 64x64 pairs of background motion (``layers: 0``, ``background_motion: 16``: shifts
-up to 8 px plus a small rotation/zoom), Adam at 2e-3, batch 4. Which of two networks leaves the
-zero-flow plateau first depends on its initialisation (here one at ~100 steps, the other at ~150); both
-are well below zero flow by step 250.
+up to 8 px plus a small rotation/zoom), Adam at 2e-3, batch 4. With each feature channel centred before the cost volume
+(``model.center_channels``, the default) both networks end at 0.16x zero-flow EPE on this project's VM;
+with one mean per sample, as before 2026-12-18, they ended at 0.30x and 0.70x there (0.32 / 0.30 on
+another machine: which of the two left the plateau in time depended on float differences between CPUs).
 """
 from __future__ import annotations
 
@@ -82,7 +83,6 @@ def test_short_unsupervised_run_learns_flow(tmp_path):
         print(f"peer {rank}: photometric {before:.2f} -> {after:.2f}; "
               f"EPE {epe:.3f} vs zero flow {zero_epe:.3f} ({epe / zero_epe:.2f}x)")
         assert after < 0.9 * before, (rank, before, after)
-    # both networks below zero flow, the better one well below. The second network's ratio is not the same
-    # on every machine with the same code and seeds (0.32 / 0.30 on one, 0.30 / 0.70 on another: float
-    # differences between CPUs grow over 100+ steps of co-teaching), so it is bounded loosely.
-    assert min(ratios) <= 0.5 and max(ratios) <= 0.8, ratios
+    # both networks well below zero flow (0.16 / 0.16 measured; the margin is for float differences
+    # between CPUs, which grow over 250 steps of co-teaching)
+    assert max(ratios) <= 0.4, ratios

@@ -52,7 +52,6 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from coteach.tasks.flow.conv import Conv2d
 from coteach.tasks.flow.ops import (
     area_downsample,
     correlation,
@@ -151,8 +150,8 @@ def channels_last(x: Tensor) -> Tensor:
 def conv(cin: int, cout: int, kernel: int = 3, stride: int = 1, dilation: int = 1,
          act: bool = True) -> nn.Module:
     """``kernel x kernel`` conv with 'same' padding (for stride 1), optionally + LeakyReLU(0.1)."""
-    layer = Conv2d(cin, cout, kernel, stride=stride, dilation=dilation,
-                   padding=((kernel - 1) * dilation) // 2)
+    layer = nn.Conv2d(cin, cout, kernel, stride=stride, dilation=dilation,
+                      padding=((kernel - 1) * dilation) // 2)
     return nn.Sequential(layer, nn.LeakyReLU(LEAKY_SLOPE, inplace=True)) if act else layer
 
 
@@ -246,7 +245,7 @@ class FlowModulation(nn.Module):
             layers.append(conv(cin, width))
             cin = width
         self.hidden = nn.Sequential(*layers)
-        self.head = Conv2d(cin, 2, 3, padding=1)
+        self.head = nn.Conv2d(cin, 2, 3, padding=1)
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
 
@@ -286,7 +285,7 @@ class CostModulation(nn.Module):
         weight = torch.zeros(self.TAPS)
         weight[self.TAPS // 2] = 1.0
         self.weight = nn.Parameter(weight)
-        self.offset_mask = Conv2d(cost_channels, 3 * self.TAPS, 3, padding=1)
+        self.offset_mask = nn.Conv2d(cost_channels, 3 * self.TAPS, 3, padding=1)
         nn.init.zeros_(self.offset_mask.weight)
         nn.init.zeros_(self.offset_mask.bias)
 

@@ -43,7 +43,6 @@ from coteach.tasks.flow.model import (LEAKY_SLOPE, REDUCED_CHANNELS, ContextNetw
                                 FeaturePyramid, FlowDecoder, FlowModulation, ModelConfig, channels_last,
                                 conv, normalize_pair)
 from coteach.tasks.flow.ops import area_downsample, correlation, modulated_deformable_filter, warp
-from coteach.tasks.flow.conv import Conv2d
 from coteach.runtime.config import field_with
 from coteach.tasks.stereo.occlusion import disparity_to_flow
 
@@ -120,7 +119,7 @@ class DisparityModulation(FlowModulation):
 
     def __init__(self, self_corr_radius: int = 3, hidden: tuple[int, ...] = (32, 32)) -> None:
         super().__init__(self_corr_radius, hidden)
-        self.head = Conv2d(self.head.in_channels, 1, 3, padding=1)
+        self.head = nn.Conv2d(self.head.in_channels, 1, 3, padding=1)
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
 
@@ -149,7 +148,7 @@ class HorizontalCostModulation(CostModulation):
 
     def __init__(self, cost_channels: int) -> None:
         super().__init__(cost_channels)
-        self.offset_mask = Conv2d(cost_channels, 2 * self.TAPS, 3, padding=1)
+        self.offset_mask = nn.Conv2d(cost_channels, 2 * self.TAPS, 3, padding=1)
         nn.init.zeros_(self.offset_mask.weight)
         nn.init.zeros_(self.offset_mask.bias)
 
@@ -165,7 +164,7 @@ class HorizontalCostModulation(CostModulation):
 def _one_channel(layer: nn.Module) -> nn.Conv2d:
     """A conv like ``layer`` (a 3x3 'same' conv) with one output channel, freshly initialised."""
     assert isinstance(layer, nn.Conv2d)
-    return Conv2d(layer.in_channels, 1, layer.kernel_size, padding=layer.padding, dilation=layer.dilation)
+    return nn.Conv2d(layer.in_channels, 1, layer.kernel_size, padding=layer.padding, dilation=layer.dilation)
 
 
 class AMStereo(nn.Module):
