@@ -258,8 +258,6 @@ def run(args: argparse.Namespace) -> dict:
             summarise_variant(entry, datasets)
             print(f"[{run_dir.name}] " + "  ".join(f"{DATASET_TITLES[d]} {means(networks, datasets)[d]['aepe']:.3f}"
                                                    for d in datasets), flush=True)
-        print(f"[{variant.name}] " + "  ".join(f"{DATASET_TITLES[d]} {results['variants'][variant.name]['mean'][d]['aepe']:.3f}"
-                                                for d in datasets), flush=True)
     for key, what in BASELINES:
         scores = score(baseline(key, threads=args.threads), datasets)
         results["baselines"][key] = {"what": what, "mean": scores}
@@ -323,8 +321,9 @@ def markdown(results: dict) -> str:
     intro = [
         "# Accuracy study: co-teaching vs a single network, FMM/CMM ablations, OpenCV baselines", "",
         f"Written by `{results['command']}` (benchmarks/accuracy.py) on {results['machine']}, "
-        f"{time.strftime('%Y-%m-%d', time.gmtime())}. Budget: {results['steps']} training steps per variant "
-        f"from `{results['config']}`" + (f" with `--set {' '.join(results['overrides'])}`" if results["overrides"] else "")
+        f"{time.strftime('%Y-%m-%d', time.gmtime())}. Budget: {results['steps']} training steps per variant"
+        + (" and seed" if results.get("seeds") else "") + f" from `{results['config']}`"
+        + (f" with `--set {' '.join(results['overrides'])}`" if results["overrides"] else "")
         + f", {results['runtime']} runtime"
         + (f", run seeds {', '.join(map(str, results['seeds']))}" if results.get("seeds") else "")
         + "; evaluation pairs: "
@@ -335,7 +334,7 @@ def markdown(results: dict) -> str:
     head = ["row"] + [f"{DATASET_TITLES[d]} AEPE" for d in ds]
     if "kitti2012" in ds:
         head += ["KITTI 2012 Fl-all", "KITTI 2012 s40+ AEPE"]
-    head.append("train wall s")
+    head.append("train wall s" + (" (all seeds)" if results.get("seeds") and len(results["seeds"]) > 1 else ""))
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
 
     def cells(mean: dict, spread: dict | None = None) -> list[str]:
