@@ -61,7 +61,7 @@ class StereoModelConfig:
     context: bool = field_with(True, help="dilated context network")
     normalize_features: bool = field_with(True, help="centre and L2-normalise features before the cost")
     center_channels: bool = field_with(True, help="centre each feature channel on its own mean (else one mean "
-                                                  "per sample, as AMFlow): docs/stereo.md")
+                                                  "per sample, as AMFlow before 2026-12-18): docs/stereo.md")
     output_level: int = field_with(2, bounds=(1, 16), help="finest decoded level (2 = 1/4 resolution)")
 
     def flow_config(self) -> ModelConfig:
