@@ -391,14 +391,14 @@ def targets(results: dict) -> list[str]:
     mark = lambda ok: "**met**" if ok else "**missed**"  # noqa: E731
     if "pair" in v and "self" in v and "synthetic" in results["datasets"]:
         r = v["pair"]["mean"]["synthetic"]["aepe"] / v["self"]["mean"]["synthetic"]["aepe"]
-        spread = max(max(n["synthetic"]["aepe"] for n in x["networks"]) - min(n["synthetic"]["aepe"] for n in x["networks"])
-                     for x in (v["pair"], v["self"]))
-        gap = v["self"]["mean"]["synthetic"]["aepe"] - v["pair"]["mean"]["synthetic"]["aepe"]
         line = (f"- co-teaching beats the single network by >= 5 % on the synthetic validation set: pair/self = "
                 f"{r:.3f} ({100 * (1 - r):.1f} % better): {mark(r <= 0.95)}")
         if v["pair"].get("spread") and v["self"].get("spread"):
             line += "; " + seed_ranges_text(v, "pair", "self")
-        else:
+        else:   # one seed: the networks of one variant are the spread
+            spread = max(max(n["synthetic"]["aepe"] for n in x["networks"]) - min(n["synthetic"]["aepe"] for n in x["networks"])
+                         for x in (v["pair"], v["self"]))
+            gap = v["self"]["mean"]["synthetic"]["aepe"] - v["pair"]["mean"]["synthetic"]["aepe"]
             line += (f"; one seed, and the networks of one variant differ by up to {spread:.3f} AEPE, so the "
                      f"margin of {gap:.3f} is " + ("within" if gap < spread else "beyond") + " that spread")
         out.append(line)

@@ -131,6 +131,9 @@ def run_config(run_dir: Path, task: str) -> "Config":
     return cfg
 
 
+_MISSING = object()
+
+
 def recorded_defaults(config_path: Path, task: str) -> list[str]:
     """``--set`` overrides for the settings the task added after ``config_path`` was written.
 
@@ -154,9 +157,6 @@ def recorded_defaults(config_path: Path, task: str) -> list[str]:
         if node is _MISSING:
             out.append(f"{key}={str(value).lower() if isinstance(value, bool) else value}")
     return out
-
-
-_MISSING = object()
 
 
 def load_peer_state(ckpt: str | os.PathLike, peer: int | None, task: str) -> PeerState:

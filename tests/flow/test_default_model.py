@@ -86,7 +86,6 @@ def test_the_terminal_preview_draws_both_images_in_colour():
     assert "255;0;0" in out and "0;0;255" in out
 
 
-
 def test_infer_example_shows_the_default_model_s_flow(tmp_path):
     p = subprocess.run([sys.executable, "-m", "launcher.cli", "infer", "--example", "--out", str(tmp_path)],
                        capture_output=True, text=True, cwd=ROOT, timeout=300)

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from coteach.tasks.flow.inference import pad_to_multiple, predict_flow
-from coteach.tasks.flow.model import AMFlow, CostModulation, FlowModulation, ModelConfig
+from coteach.tasks.flow.model import AMFlow, CostModulation, FlowModulation, ModelConfig, normalize_pair
 from coteach.runtime.config import ConfigError, from_mapping
 
 # 4 levels (multiple of 16), decoded at 1/16, 1/8, 1/4: three flows out, small widths.
@@ -244,7 +244,6 @@ def test_center_channels_centres_each_feature_channel_before_the_cost():
     with torch.no_grad():
         fa, fb = a(img1, img2, with_backward=False), b(img1, img2, with_backward=False)
     assert not torch.allclose(fa[0][0], fb[0][0])
-    from coteach.tasks.flow.model import normalize_pair
     offset = torch.linspace(-3.0, 3.0, 8).view(1, 8, 1, 1)   # each channel's own offset
     x1, x2 = torch.rand(2, 8, 6, 7) + offset, torch.rand(2, 8, 6, 7) + offset
     c1, c2 = normalize_pair(x1, x2, per_channel=True)
