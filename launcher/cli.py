@@ -77,48 +77,33 @@ def build_parser() -> argparse.ArgumentParser:
     elastic_args(gang)
     gang.set_defaults(func=_lazy("launcher.elastic", "elastic"))
 
-    mon = sub.add_parser("monitor", help="watch a run's live console from anywhere (its telemetry)",
-                         description="Show the live console of a run that publishes telemetry "
-                                     "(runtime.telemetry_bind); attaching and detaching never disturb it.")
-    from launcher.monitor import add_arguments as monitor_args
+    _module_command(sub, "monitor", "launcher.monitor", "monitor",
+                    help="watch a run's live console from anywhere (its telemetry)",
+                    description="Show the live console of a run that publishes telemetry "
+                                "(runtime.telemetry_bind); attaching and detaching never disturb it.")
 
-    monitor_args(mon)
-    mon.set_defaults(func=_lazy("launcher.monitor", "monitor"))
+    _module_command(sub, "infer", "launcher.infer", "infer",
+                    help="run a trained network on image pairs, folders of frames or videos",
+                    description="Write the task's map and a colour-coded PNG per pair (flow: .flo or KITTI "
+                                "PNG per pair of frames; --task stereo: a KITTI disparity PNG per "
+                                "LEFT RIGHT pair), optionally an mp4 of views and maps side by side.")
 
-    inf = sub.add_parser("infer", help="run a trained network on image pairs, folders of frames or videos",
-                         description="Write the task's map and a colour-coded PNG per pair (flow: .flo or KITTI "
-                                     "PNG per pair of frames; --task stereo: a KITTI disparity PNG per "
-                                     "LEFT RIGHT pair), optionally an mp4 of views and maps side by side.")
-    from launcher.infer import add_arguments as infer_args
+    _module_command(sub, "eval", "launcher.evaluate", "evaluate",
+                    help="score a checkpoint or an OpenCV baseline on a dataset with ground truth",
+                    description="The task's metrics per sample (flow: AEPE, Fl-all, 1/3/5 px outliers, "
+                                "noc/occ; --task stereo: EPE, D1-all, bad-1/2/3, all and noc); a rich "
+                                "table and optionally JSON. --method evaluates OpenCV's classical methods "
+                                "instead.")
 
-    infer_args(inf)
-    inf.set_defaults(func=_lazy("launcher.infer", "infer"))
+    _module_command(sub, "export", "launcher.export", "export",
+                    help="export a trained network as TorchScript or ONNX",
+                    description="Export a checkpoint's network: two padded images in, the task's "
+                                "full-resolution map out (flow: the forward flow; --task stereo: the left "
+                                "disparity), traced for one input size.")
 
-    ev = sub.add_parser("eval", help="score a checkpoint or an OpenCV baseline on a dataset with ground truth",
-                        description="The task's metrics per sample (flow: AEPE, Fl-all, 1/3/5 px outliers, "
-                                    "noc/occ; --task stereo: EPE, D1-all, bad-1/2/3, all and noc); a rich "
-                                    "table and optionally JSON. --method evaluates OpenCV's classical methods "
-                                    "instead.")
-    from launcher.evaluate import add_arguments as eval_args
-
-    eval_args(ev)
-    ev.set_defaults(func=_lazy("launcher.evaluate", "evaluate"))
-
-    exp = sub.add_parser("export", help="export a trained network as TorchScript or ONNX",
-                         description="Export a checkpoint's network: two padded images in, the task's "
-                                     "full-resolution map out (flow: the forward flow; --task stereo: the left "
-                                     "disparity), traced for one input size.")
-    from launcher.export import add_arguments as export_args
-
-    export_args(exp)
-    exp.set_defaults(func=_lazy("launcher.export", "export"))
-
-    plot = sub.add_parser("plot", help="PNG plots of a run's metrics (losses, schedule, occlusion, disagreement)",
-                          description="Plot a run's metrics.jsonl over steps, one line per peer.")
-    from launcher.plot import add_arguments as plot_args
-
-    plot_args(plot)
-    plot.set_defaults(func=_lazy("launcher.plot", "plot"))
+    _module_command(sub, "plot", "launcher.plot", "plot",
+                    help="PNG plots of a run's metrics (losses, schedule, occlusion, disagreement)",
+                    description="Plot a run's metrics.jsonl over steps, one line per peer.")
 
     keys = sub.add_parser("keys", help="CURVE keys for runs across hosts",
                           description="CURVE key pairs and the allow-list (runtime.curve, runtime.keys_dir).")
@@ -137,6 +122,13 @@ def build_parser() -> argparse.ArgumentParser:
     configs.add_argument("name", nargs="?", metavar="NAME", help="print this config's text (e.g. to copy it)")
     configs.set_defaults(func=_cmd_configs)
     return parser
+
+
+def _module_command(sub, name: str, module: str, func: str, help: str, description: str) -> None:
+    """Add the subcommand ``name`` whose arguments (``add_arguments``) and body (``func``) live in ``module``."""
+    parser = sub.add_parser(name, help=help, description=description)
+    importlib.import_module(module).add_arguments(parser)
+    parser.set_defaults(func=_lazy(module, func))
 
 
 def _lazy(module: str, name: str):

@@ -51,25 +51,35 @@ class DataConfig:
             return
         if self.kind == "video" and not self.root:
             raise ConfigError("data.root: kind 'video' needs data.root, the video file")
-        for name in ("resize", "crop"):
-            value = getattr(self, name)
-            if value is not None and (len(value) != 2 or min(value) < 8):
-                raise ConfigError(f"data.{name}: expected [height, width], each at least 8, got {list(value)}")
-        if self.crop is None and self.resize is None:
-            raise ConfigError(f"data.crop: kind {self.kind!r} needs the training size, as data.crop "
-                              f"[height, width] (random crops) and/or data.resize [height, width]")
-        if self.crop is not None and self.resize is not None and (
-                self.crop[0] > self.resize[0] or self.crop[1] > self.resize[1]):
-            raise ConfigError(f"data.crop: {list(self.crop)} is larger than data.resize {list(self.resize)}")
+        check_frame_size(self.kind, self.resize, self.crop)
 
     @property
     def size(self) -> tuple[int, int]:
         """(height, width) of the training pairs."""
         if self.kind == "synthetic":
             return self.synthetic.height, self.synthetic.width
-        size = self.crop if self.crop is not None else self.resize
-        assert size is not None
-        return int(size[0]), int(size[1])
+        return frame_size(self.resize, self.crop)
+
+
+def check_frame_size(kind: str, resize: Optional[tuple[int, ...]], crop: Optional[tuple[int, ...]]) -> None:
+    """Raise a ConfigError unless real frames of ``kind`` have a training size: ``data.resize`` and/or
+    ``data.crop``, each [height, width] of at least 8, the crop within the resize."""
+    for name, value in (("resize", resize), ("crop", crop)):
+        if value is not None and (len(value) != 2 or min(value) < 8):
+            raise ConfigError(f"data.{name}: expected [height, width], each at least 8, got {list(value)}")
+    if crop is None and resize is None:
+        raise ConfigError(f"data.crop: kind {kind!r} needs the training size, as data.crop "
+                          f"[height, width] (random crops) and/or data.resize [height, width]")
+    if crop is not None and resize is not None and (crop[0] > resize[0] or crop[1] > resize[1]):
+        raise ConfigError(f"data.crop: {list(crop)} is larger than data.resize {list(resize)}")
+
+
+def frame_size(resize: Optional[tuple[int, ...]], crop: Optional[tuple[int, ...]]) -> tuple[int, int]:
+    """(height, width) of training pairs cut from real frames: the crop, else the resize (checked by
+    :func:`check_frame_size`)."""
+    size = crop if crop is not None else resize
+    assert size is not None
+    return int(size[0]), int(size[1])
 
 
 def resize_pair(img1: np.ndarray, img2: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:

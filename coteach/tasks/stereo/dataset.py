@@ -19,7 +19,8 @@ from typing import Literal, Optional
 
 import numpy as np
 
-from coteach.tasks.flow.dataset import VALIDATION_OFFSET, random_crop, resize_pair
+from coteach.tasks.flow.dataset import (VALIDATION_OFFSET, check_frame_size, frame_size, random_crop,
+                                       resize_pair)
 from coteach.runtime.config import ConfigError, field_with
 from coteach.tasks.stereo.readers import StereoDataset, open_stereo_dataset
 from coteach.tasks.stereo.synthetic import StereoSyntheticConfig, StereoSyntheticSample, make_stereo_sample
@@ -50,25 +51,14 @@ class StereoDataConfig:
             raise ConfigError(f"data.frames: expected a list of frame numbers 0-99, got {list(self.frames)}")
         if self.kind == "stereo-folder" and not self.root:
             raise ConfigError("data.root: kind 'stereo-folder' needs data.root, the folder of pairs")
-        for name in ("resize", "crop"):
-            value = getattr(self, name)
-            if value is not None and (len(value) != 2 or min(value) < 8):
-                raise ConfigError(f"data.{name}: expected [height, width], each at least 8, got {list(value)}")
-        if self.crop is None and self.resize is None:
-            raise ConfigError(f"data.crop: kind {self.kind!r} needs the training size, as data.crop "
-                              f"[height, width] (random crops) and/or data.resize [height, width]")
-        if self.crop is not None and self.resize is not None and (
-                self.crop[0] > self.resize[0] or self.crop[1] > self.resize[1]):
-            raise ConfigError(f"data.crop: {list(self.crop)} is larger than data.resize {list(self.resize)}")
+        check_frame_size(self.kind, self.resize, self.crop)
 
     @property
     def size(self) -> tuple[int, int]:
         """(height, width) of the training pairs."""
         if self.kind == "synthetic":
             return self.synthetic.height, self.synthetic.width
-        size = self.crop if self.crop is not None else self.resize
-        assert size is not None
-        return int(size[0]), int(size[1])
+        return frame_size(self.resize, self.crop)
 
 
 def open_pairs(cfg: StereoDataConfig) -> StereoDataset:
