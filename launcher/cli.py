@@ -6,6 +6,7 @@ import argparse
 import importlib
 import sys
 from pathlib import Path
+from types import ModuleType
 from typing import Sequence
 
 from coteach.data.base import DatasetError
@@ -13,6 +14,8 @@ from coteach.runtime.checkpoint import CheckpointError
 from coteach.runtime.coordinator import RunFailed
 from coteach.runtime.config import ConfigError
 from coteach.runtime.run_dir import RunDirError
+from launcher import evaluate as evaluate_module, export as export_module, infer as infer_module
+from launcher import monitor as monitor_module, plot as plot_module
 from launcher.errors import UsageError
 
 USER_ERRORS: tuple[type[BaseException], ...] = (ConfigError, CheckpointError, RunDirError, DatasetError,
@@ -77,31 +80,31 @@ def build_parser() -> argparse.ArgumentParser:
     elastic_args(gang)
     gang.set_defaults(func=_lazy("launcher.elastic", "elastic"))
 
-    _module_command(sub, "monitor", "launcher.monitor", "monitor",
+    _module_command(sub, "monitor", monitor_module, "monitor",
                     help="watch a run's live console from anywhere (its telemetry)",
                     description="Show the live console of a run that publishes telemetry "
                                 "(runtime.telemetry_bind); attaching and detaching never disturb it.")
 
-    _module_command(sub, "infer", "launcher.infer", "infer",
+    _module_command(sub, "infer", infer_module, "infer",
                     help="run a trained network on image pairs, folders of frames or videos",
                     description="Write the task's map and a colour-coded PNG per pair (flow: .flo or KITTI "
                                 "PNG per pair of frames; --task stereo: a KITTI disparity PNG per "
                                 "LEFT RIGHT pair), optionally an mp4 of views and maps side by side.")
 
-    _module_command(sub, "eval", "launcher.evaluate", "evaluate",
+    _module_command(sub, "eval", evaluate_module, "evaluate",
                     help="score a checkpoint or an OpenCV baseline on a dataset with ground truth",
                     description="The task's metrics per sample (flow: AEPE, Fl-all, 1/3/5 px outliers, "
                                 "noc/occ; --task stereo: EPE, D1-all, bad-1/2/3, all and noc); a rich "
                                 "table and optionally JSON. --method evaluates OpenCV's classical methods "
                                 "instead.")
 
-    _module_command(sub, "export", "launcher.export", "export",
+    _module_command(sub, "export", export_module, "export",
                     help="export a trained network as TorchScript or ONNX",
                     description="Export a checkpoint's network: two padded images in, the task's "
                                 "full-resolution map out (flow: the forward flow; --task stereo: the left "
                                 "disparity), traced for one input size.")
 
-    _module_command(sub, "plot", "launcher.plot", "plot",
+    _module_command(sub, "plot", plot_module, "plot",
                     help="PNG plots of a run's metrics (losses, schedule, occlusion, disagreement)",
                     description="Plot a run's metrics.jsonl over steps, one line per peer.")
 
@@ -124,11 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _module_command(sub, name: str, module: str, func: str, help: str, description: str) -> None:
+def _module_command(sub, name: str, module: ModuleType, func: str, help: str, description: str) -> None:
     """Add the subcommand ``name`` whose arguments (``add_arguments``) and body (``func``) live in ``module``."""
     parser = sub.add_parser(name, help=help, description=description)
-    importlib.import_module(module).add_arguments(parser)
-    parser.set_defaults(func=_lazy(module, func))
+    module.add_arguments(parser)
+    parser.set_defaults(func=getattr(module, func))
 
 
 def _lazy(module: str, name: str):
