@@ -219,7 +219,7 @@ def main(argv=None) -> int:
     recipe = json.loads((out / "weights" / "recipe.json").read_text(encoding="utf-8"))
 
     measured = {}
-    for i, (stage, steps) in enumerate(zip(stages, timed.steps)):
+    for stage, steps in zip(stages, timed.steps):
         if len(steps) > 2:
             measured[stage.name] = (steps[-1][1] - steps[1][1]) / (steps[-1][0] - steps[1][0])
     result = {
