@@ -25,8 +25,9 @@ until step S of the run, the same bound on every restart.
 
 Faults: the coordinator cannot start processes under torchrun, so it never restarts peers itself
 (``runtime.max_restarts`` is not used): any fault ends the gang with a non-zero status (the
-coordinator exits 1 naming the peer, the step and the cause; peers it stops before the run finished
-exit 5), and torchrun's ``--max-restarts`` decides whether the gang starts again. Each gang's
+coordinator exits 1 naming the peer, the step and the cause, also in torchrun's error file; peers it
+stops before the run finished exit 5, those on its node only once torchrun has seen it exit), and
+torchrun's ``--max-restarts`` decides whether the gang starts again. Each gang's
 coordinator starts at incarnation = its gang number, so a fault drill of incarnation 0 acts in the first
 gang only.
 """
@@ -59,6 +60,9 @@ REQUIRED = ("RANK", "LOCAL_RANK", "WORLD_SIZE", "LOCAL_WORLD_SIZE", "MASTER_ADDR
 PORT_KEY = "coteach/coordinator_port"
 #: How many gangs of this torchrun run have started a coordinator (RANK 0 adds one).
 GANGS_KEY = "coteach/gangs"
+#: How long a stopped peer on the coordinator's node waits for torchrun to end it
+#: (leave_the_end_to_torchrun): torchrun polls its processes every --monitor-interval (0.1 s by default).
+END_GRACE_S = 30.0
 
 
 @dataclass(frozen=True)
@@ -232,7 +236,8 @@ def coordinator_rank(args: argparse.Namespace, env: GangEnv, cfg: Config) -> int
                                                          resume=resume, observer=view.observer, local_peers=False,
                                                          bind=bind, insecure=args.insecure, prepare=prepare))
             lines, status = finish_run(view, result, run_dir, resume_cmd, cfg.task)
-    except RunFailed:
+    except RunFailed as exc:
+        write_error_file(f"coteach: run failed: {exc}")
         left = env.max_restarts - env.restart_count
         print(f"coteach: the gang ends (rank 0 exits 1); "
               + (f"torchrun restarts it ({left} of its {env.max_restarts} restarts left) and the run continues "
@@ -246,7 +251,7 @@ def coordinator_rank(args: argparse.Namespace, env: GangEnv, cfg: Config) -> int
 
 # -- RANKs 1..N ----------------------------------------------------------------------------------------
 def peer_rank(args: argparse.Namespace, env: GangEnv, cfg: Config) -> int:
-    from coteach.runtime.peer_process import EXIT_COORDINATOR_LOST, PeerOptions, run_peer
+    from coteach.runtime.peer_process import EXIT_COORDINATOR_LOST, EXIT_STOPPED_UNFINISHED, PeerOptions, run_peer
     from launcher.worker import build_from_config_text
 
     rt = cfg.run.runtime
@@ -264,7 +269,29 @@ def peer_rank(args: argparse.Namespace, env: GangEnv, cfg: Config) -> int:
                        task_name=cfg.task, rank_hint=env.peer_rank, curve=curve, join_timeout_s=rt.join_timeout_s,
                        heartbeat_ivl_s=rt.heartbeat_ivl_s, heartbeat_timeout_s=rt.heartbeat_timeout_s,
                        device_index=env.local_peer_index, unfinished_stop_fails=True)
-    return run_peer(opts, build_from_config_text)
+    status = run_peer(opts, build_from_config_text)
+    if status == EXIT_STOPPED_UNFINISHED and env.group_rank == 0:
+        leave_the_end_to_torchrun(END_GRACE_S)
+    return status
+
+
+def write_error_file(message: str, environ: Mapping[str, str] | None = None) -> None:
+    """Tell torchrun why this process fails: its agent reads ``TORCHELASTIC_ERROR_FILE`` (a per-process
+    path it sets) and prints the message, with the time of the failure, as the gang's root cause."""
+    path = (os.environ if environ is None else environ).get("TORCHELASTIC_ERROR_FILE")
+    if path:
+        try:
+            atomic_write(Path(path), json.dumps({"message": message, "timestamp": int(time.time())}).encode())
+        except OSError:  # torchrun then shows no reason; the coordinator's own log line still does
+            pass
+
+
+def leave_the_end_to_torchrun(grace_s: float) -> None:
+    """A peer on the coordinator's node that the coordinator stopped before the run finished waits for
+    torchrun to end it (SIGTERM, once torchrun sees the coordinator exit 1), for at most ``grace_s``.
+    torchrun names the first process it sees failing as the gang's root cause: exiting at once, a
+    peer could be seen first (exit 5) and hide the coordinator's reason."""
+    time.sleep(grace_s)
 
 
 def coordinator_port(store, host: str, timeout_s: float) -> int | str:
@@ -302,4 +329,5 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-live", action="store_true", help="plain log lines instead of the live console")
 
 
-__all__ = ["GangEnv", "elastic", "add_arguments", "check_gang", "coordinator_port", "open_or_create"]
+__all__ = ["GangEnv", "elastic", "add_arguments", "check_gang", "coordinator_port", "leave_the_end_to_torchrun",
+           "open_or_create", "write_error_file"]

@@ -9,7 +9,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 ROOT = Path(__file__).resolve().parents[2]
 COTEACH = [sys.executable, "-m", "launcher.cli"]
@@ -27,10 +27,11 @@ class Procs:
         self.procs: dict[str, subprocess.Popen] = {}
         self._files: list = []
 
-    def start(self, name: str, args: Sequence[str], prefix: Sequence[str] = ()) -> subprocess.Popen:
+    def start(self, name: str, args: Sequence[str], prefix: Sequence[str] = (),
+              env: Mapping[str, str] | None = None) -> subprocess.Popen:
         out = open(self.log_dir / f"{name}.log", "wb")
         self._files.append(out)
-        env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONFAULTHANDLER="1")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONFAULTHANDLER="1", **(env or {}))
         proc = subprocess.Popen([*prefix, *args], stdout=out, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, cwd=ROOT, env=env, start_new_session=True)
         self.procs[name] = proc

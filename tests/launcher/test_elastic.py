@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -21,7 +22,8 @@ from coteach.runtime import protocol
 from coteach.runtime.config import ConfigError
 from coteach.runtime.peer_process import PeerOptions, run_peer
 from coteach.runtime.run_dir import RunDirError
-from launcher.elastic import MARKER, PORT_KEY, GangEnv, check_gang, coordinator_port, open_or_create
+from launcher.elastic import (MARKER, PORT_KEY, GangEnv, check_gang, coordinator_port, open_or_create,
+                              write_error_file)
 from launcher.errors import UsageError
 from launcher.worker import build_from_config_text
 from tests.launcher.procs import COTEACH, FAST, ROOT, TOY, Procs, assert_none_left, trace
@@ -200,9 +202,65 @@ def test_without_restarts_left_the_gang_fails_naming_the_peer(tmp_path):
         assert "runtime.max_restarts=2 is not used under torchrun" in log
         assert "coteach: run failed: peer 0 failed at step 3" in log
         assert "torchrun has no restarts left (--max-restarts 0)" in log
-        assert "rank      : 0 (local_rank: 0)\n  exitcode  : 1" in log  # torchrun's root cause: the coordinator
+        root_cause = log.split("Root Cause (first observed failure):", 1)[1]  # torchrun's summary, at the end
+        assert "rank      : 0 (local_rank: 0)\n  exitcode  : 1" in root_cause, root_cause  # the coordinator,
+        assert "traceback : coteach: run failed: peer 0 failed at step 3" in root_cause  # with its reason
     finally:
         procs.kill_all()
+    assert_none_left(str(tmp_path))
+
+
+def test_the_error_file_is_what_torchrun_reads_as_the_root_cause(tmp_path):
+    from torch.distributed.elastic.multiprocessing.errors import ProcessFailure
+
+    path = tmp_path / "error.json"
+    before = int(time.time())
+    write_error_file("coteach: run failed: peer 1 failed at step 3: sent teaching map with NaN",
+                     {"TORCHELASTIC_ERROR_FILE": str(path)})
+    failure = ProcessFailure(local_rank=0, pid=1, exitcode=1, error_file=str(path))  # torchrun's own reader
+    assert failure.message == "coteach: run failed: peer 1 failed at step 3: sent teaching map with NaN"
+    assert before <= failure.timestamp <= time.time()
+    write_error_file("unseen", {})  # not under torchrun's agent: nothing written, no error
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["error.json"]
+
+
+@pytest.mark.parametrize("group_rank", [0, 1])
+@pytest.mark.timeout(300)
+def test_a_peer_stopped_unfinished_leaves_the_end_to_torchrun_on_the_coordinators_node(tmp_path, group_rank):
+    """torchrun names the first process it sees failing as the root cause: on RANK 0's node a stopped
+    peer waits for torchrun's SIGTERM (torchrun ends the gang once the coordinator exits 1), so that is
+    the coordinator; on another node the peer exits 5 at once, for its own torchrun to restart."""
+    import torch.distributed as dist
+
+    cfg = load_config(TOY)
+    store = dist.TCPStore("127.0.0.1", 0, is_master=True, wait_for_workers=False)
+    ctx = zmq.Context()
+    router = ctx.socket(zmq.ROUTER)
+    router.setsockopt(zmq.LINGER, 0)
+    store.set(PORT_KEY, str(router.bind_to_random_port("tcp://127.0.0.1")))
+    env = {"RANK": "1", "LOCAL_RANK": "1" if group_rank == 0 else "0", "WORLD_SIZE": "3",
+           "LOCAL_WORLD_SIZE": "3" if group_rank == 0 else "2", "GROUP_RANK": str(group_rank),
+           "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(store.port)}
+    procs = Procs(tmp_path / "logs")
+    try:
+        proc = procs.start("peer", [*COTEACH, "elastic", "--config", TOY, "--peers", "2", "--run-dir",
+                                    str(tmp_path / "run"), "--no-live", *FAST], env=env)
+        assert router.poll(120_000), procs.log("peer")
+        rid, *_ = router.recv_multipart()
+        router.send_multipart([rid, *protocol.welcome(0, "r", 0, cfg.yaml_text())])
+        router.send_multipart([rid, *protocol.stop("giving up: peer 1 at step 3: ...")])
+        procs.wait_for("peer", protocol.STOPPED_LINE, timeout=60)
+        if group_rank == 0:
+            with pytest.raises(subprocess.TimeoutExpired):
+                proc.wait(timeout=5)  # still there, 5 s after the STOP
+            proc.send_signal(signal.SIGTERM)  # torchrun, once it has seen the coordinator exit
+            assert proc.wait(timeout=30) == -signal.SIGTERM
+        else:
+            assert procs.wait("peer", timeout=60) == 5, procs.log("peer")
+    finally:
+        procs.kill_all()
+        router.close(0)
+        ctx.term()
     assert_none_left(str(tmp_path))
 
 
