@@ -60,6 +60,9 @@ TELEMETRY_VERSION = 2
 REJECT_IVL_S = 1.0
 #: How many unknown routing ids the REJECT rate limit remembers (the oldest is forgotten first).
 REJECT_MEMORY = 4096
+#: At most this many queued messages are read before each liveness check while collecting replies (a
+#: flood of messages cannot put the checks off).
+DRAIN_LIMIT = 256
 
 
 def max_frame_bytes(task: Task, run: RunConfig) -> int:
@@ -489,6 +492,14 @@ class Coordinator:
         deadline = time.monotonic() + limit
         tick = min(0.05, self.run.runtime.heartbeat_ivl_s / 2)
         while len(got) < self.n:
+            # what is queued first: a coordinator that was busy (a checkpoint's fsync, a loaded host) reads
+            # the life signs, and a dead peer's ERROR, that arrived meanwhile before it judges anyone
+            for _ in range(DRAIN_LIMIT):
+                if len(got) >= self.n or not self.sock.poll(0):
+                    break
+                self._poll_once(0, step, kind, got, expected)
+            if len(got) >= self.n:
+                break
             self._check_processes(step)
             self._check_heartbeats(step)
             if time.monotonic() > deadline:

@@ -207,7 +207,9 @@ class PeerProcess:
             protocol.send(self.sock, protocol.hello(self.opts.task_name, None, pid=os.getpid(),
                                                     host=pysocket.gethostname()[:255], device=offered,
                                                     rank=self.opts.rank_hint))
-            msg = self._recv(max(0.1, deadline - time.monotonic()))
+            # a busy coordinator (a checkpoint's fsync) answers late: each HELLO gets at least the
+            # heartbeat timeout, or the last one would read as a lost coordinator instead of its REJECT
+            msg = self._recv(max(self.opts.heartbeat_timeout_s, deadline - time.monotonic()))
             if msg.kind != protocol.REJECT or not msg.fields["retryable"] or time.monotonic() >= deadline:
                 break
             print(f"coteach peer: not admitted yet ({msg.fields['reason']}); trying again", file=sys.stderr,

@@ -24,5 +24,6 @@ def test_step_profile_in_miniature_prints_every_part_and_the_floor():
     assert {"convolutions", "correlation", "deformable filter", "warping", "census", "occlusion",
             "optimiser", "other", "total"} <= set(out["parts_s"])
     assert out["gflops"] > 0 and out["floor_s"] > 0 and out["step_s"] > 0
-    # the JSON rounds the floor to 0.1 ms, which at this size is a few per cent of it
-    assert abs(out["step_over_floor"] / (out["step_s"] / out["floor_s"]) - 1) < 0.05
+    # the ratio is the step over the floor, up to the JSON's rounding (0.1 ms each, the ratio to 0.001)
+    rounding = 0.00005 / out["floor_s"] + 0.00005 / out["step_s"] + 0.0005 / out["step_over_floor"]
+    assert abs(out["step_over_floor"] / (out["step_s"] / out["floor_s"]) - 1) <= rounding * 1.01

@@ -74,7 +74,7 @@ def test_every_peer_receives_byte_identical_batches_and_theta(tmp_path):
     threads = []
     for rank in range(3):
         opts = PeerOptions(connect=endpoint, run_dir=tmp_path, task_name="flow", rank_hint=rank,
-                           heartbeat_ivl_s=0.2, heartbeat_timeout_s=3.0)
+                           heartbeat_ivl_s=0.2, heartbeat_timeout_s=10.0)
         proc = PeerProcess(opts, spying_build)
         t = threading.Thread(target=_serve, args=(proc,), daemon=True)
         t.start()

@@ -25,7 +25,7 @@ HEARTBEAT_S = 5.0  # runtime.heartbeat_timeout_s of the link test: the detection
 def reference(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("ref") / "run"
     done = subprocess.run([*COTEACH, "launch", "--config", TOY, "--run-dir", str(run_dir), "--steps", str(STEPS),
-                           "--no-live"], capture_output=True, text=True, timeout=180, cwd=ROOT)
+                           "--no-live", *FAST], capture_output=True, text=True, timeout=180, cwd=ROOT)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     return trace(run_dir)
 

@@ -137,7 +137,7 @@ def reference(tmp_path_factory):
     """The fault-free `coteach launch` run of the toy config (ipc, its own supervised peers)."""
     run_dir = tmp_path_factory.mktemp("ref") / "run"
     done = subprocess.run([*COTEACH, "launch", "--config", TOY, "--run-dir", str(run_dir), "--steps", str(STEPS),
-                           "--no-live"], capture_output=True, text=True, timeout=180, cwd=ROOT)
+                           "--no-live", *FAST], capture_output=True, text=True, timeout=180, cwd=ROOT)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     recs = trace(run_dir)
     assert len(recs) == 2 * STEPS
@@ -301,7 +301,7 @@ def test_ctrl_c_checkpoints_and_resume_continues_to_the_fault_free_trace(tmp_pat
     slow = ["--set", "toy.step_sleep_s=0.2"]  # changes no number; the interrupt lands mid-run
     try:
         _torchrun(procs, "gang", tmp_path / "run", *slow)
-        procs.wait_for("gang", rf"step 8/{STEPS} ", 120)
+        procs.wait_for("gang", rf"step 3/{STEPS} ", 120)  # 17 steps of 0.2 s left for the interrupt to land
         os.killpg(procs.procs["gang"].pid, signal.SIGINT)  # its own session: the terminal's group
         assert procs.wait("gang", timeout=120) != 0  # torchrun itself reports the signal
         log = procs.log("gang")

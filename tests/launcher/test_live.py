@@ -11,7 +11,7 @@ from pathlib import Path
 
 from coteach.runtime.checkpoint import read_latest
 from coteach.runtime.sockets import free_tcp_port
-from tests.launcher.procs import assert_none_left
+from tests.launcher.procs import FAST, assert_none_left
 from tests.launcher.ptys import run_in_pty
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -63,7 +63,7 @@ def test_ctrl_c_under_the_live_view_and_a_monitor_over_telemetry(tmp_path):
 
     try:
         rc, out = run_in_pty([*COTEACH, "launch", "--config", "configs/toy.yaml", "--run-dir", str(run),
-                              "--set", "toy.step_sleep_s=0.1",
+                              "--set", "toy.step_sleep_s=0.1", *FAST,
                               "--set", f"runtime.telemetry_bind=tcp://127.0.0.1:{port}"],
                              timeout=120, cwd=ROOT, on_output=ctrl_c_after_step_4)
         monitor.wait(timeout=60)

@@ -21,7 +21,7 @@ def reference(tmp_path_factory):
     """The ipc `coteach launch` run of the toy config."""
     run_dir = tmp_path_factory.mktemp("ref") / "run"
     done = subprocess.run([*COTEACH, "launch", "--config", TOY, "--run-dir", str(run_dir),
-                           "--steps", str(STEPS), "--no-live"],
+                           "--steps", str(STEPS), "--no-live", *FAST],
                           capture_output=True, text=True, timeout=180, cwd=ROOT)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     recs = trace(run_dir)

@@ -71,9 +71,11 @@ def test_a_lost_worker_is_readmitted_after_the_restart(tmp_path, reference, curv
     worker_keys = ["--keys", str(keys)] if curve else []
     procs = Procs(tmp_path / "logs")
     try:
-        endpoint = coordinator(procs, tmp_path / "run", "--set", "runtime.max_restarts=1", *secure)
+        # a heartbeat timeout of 30 s: the new worker 1 (a fresh interpreter importing torch) must ask
+        # to join before the coordinator faults the frozen one
+        endpoint = coordinator(procs, tmp_path / "run", "--set", "runtime.max_restarts=1", *secure, hb_timeout=30)
         for r in range(2):
-            worker(procs, f"worker{r}", endpoint, r, tmp_path / f"host{r}", *worker_keys)
+            worker(procs, f"worker{r}", endpoint, r, tmp_path / f"host{r}", *worker_keys, hb_timeout=30)
         procs.wait_for("coordinator", r"\nstep 7/", 120)
         frozen = procs.procs["worker1"]
         os.kill(frozen.pid, signal.SIGSTOP)
@@ -119,13 +121,14 @@ def test_workers_whose_coordinator_dies_exit_3_and_leave_nothing(tmp_path):
 def test_join_timeout_fails_the_run_and_stops_the_worker_that_joined(tmp_path):
     procs = Procs(tmp_path / "logs")
     try:
-        endpoint = coordinator(procs, tmp_path / "run", "--set", "runtime.join_timeout_s=8")
+        endpoint = coordinator(procs, tmp_path / "run", "--set", "runtime.join_timeout_s=30")
         worker(procs, "worker0", endpoint, 0, tmp_path / "host0")
+        procs.wait_for("coordinator", r"peer 0 joined", 30)  # the one that joins, before the one that cannot
         worker(procs, "wrong-task", endpoint, 1, tmp_path / "host1", "--task", "flow")
         assert wait_exit(procs, "wrong-task") == 2  # not retryable: exit at once
         assert "rejected by the coordinator" in procs.log("wrong-task") and "task" in procs.log("wrong-task")
         assert wait_exit(procs, "coordinator") == 1
-        assert "only 1 of 2 peers joined within 8 s" in procs.log("coordinator")
+        assert "only 1 of 2 peers joined within 30 s" in procs.log("coordinator")
         assert "Traceback" not in procs.log("coordinator")
         assert wait_exit(procs, "worker0", 60) == 0  # STOPped, not left waiting
         assert "stopped by the coordinator (the run failed to start)" in procs.log("worker0")

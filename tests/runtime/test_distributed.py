@@ -18,6 +18,7 @@ from coteach.runtime.local import LocalRuntime, RunObserver
 from coteach.runtime.metrics import read_metrics
 from coteach.runtime.run_dir import create_run_dir
 from launcher.distributed import launch_distributed
+from tests.launcher.procs import FAST
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -157,8 +158,9 @@ def test_resume_equals_straight_run(tmp_path):
 
 def fault_bound_s(kind, rt):
     """What the runtime promises (an exit at once, a heartbeat timeout, the step deadline's floor), plus
-    2 s of slack for a loaded machine: generous, yet a detection that waited for the next bound would fail."""
-    return {"kill": 0.0, "stop": rt.heartbeat_timeout_s, "hang": rt.step_deadline_floor_s}[kind] + 2.0
+    5 s of slack for a loaded machine (the dead peer still has to wake, read step 12 and die): generous, yet
+    a kill seen only by the next bound (the 10 s heartbeat timeout) would fail."""
+    return {"kill": 0.0, "stop": rt.heartbeat_timeout_s, "hang": rt.step_deadline_floor_s}[kind] + 5.0
 
 
 @pytest.fixture(scope="module")
@@ -198,7 +200,7 @@ def test_cli_exit_status_and_no_orphans_when_a_peer_dies(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "launcher.cli", "launch", "--config", str(ROOT / "configs" / "toy.yaml"),
          "--run-dir", str(run_dir), "--steps", "20", "--no-live",
-         "--set", "runtime.faults=[raise:1:4]", "--set", "runtime.max_restarts=0"],
+         "--set", "runtime.faults=[raise:1:4]", "--set", "runtime.max_restarts=0", *FAST],
         capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert proc.returncode == 1, proc.stderr
     assert "peer 1 failed at step 4" in proc.stderr and "injected fault" in proc.stderr
@@ -211,7 +213,7 @@ def test_launcher_killed_takes_its_peers_with_it(tmp_path):
     run_dir = tmp_path / "killed"
     proc = subprocess.Popen(
         [sys.executable, "-m", "launcher.cli", "launch", "--config", str(ROOT / "configs" / "toy.yaml"),
-         "--run-dir", str(run_dir), "--no-live", "--set", "toy.step_sleep_s=0.2"],
+         "--run-dir", str(run_dir), "--no-live", "--set", "toy.step_sleep_s=0.2", *FAST],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
     try:
         deadline = time.monotonic() + 60
@@ -235,7 +237,7 @@ def test_launcher_killed_takes_its_peers_with_it(tmp_path):
 def test_ctrl_c_checkpoints_stops_every_peer_and_resumes_as_an_uninterrupted_run(tmp_path):
     run_dir = tmp_path / "sigint"
     cmd = [sys.executable, "-m", "launcher.cli", "launch", "--config", str(ROOT / "configs" / "toy.yaml"),
-           "--run-dir", str(run_dir), "--no-live", "--set", "toy.step_sleep_s=0.1"]
+           "--run-dir", str(run_dir), "--no-live", "--set", "toy.step_sleep_s=0.1", *FAST]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
     out = []
     try:
@@ -262,7 +264,7 @@ def test_ctrl_c_checkpoints_stops_every_peer_and_resumes_as_an_uninterrupted_run
     assert step >= 3
     assert_gone(pids)
     resumed = subprocess.run([sys.executable, "-m", "launcher.cli", "launch", "--resume", str(run_dir),
-                              "--no-live", "--steps", "2"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+                              "--no-live", "--steps", "2", *FAST], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert resumed.returncode == 0, resumed.stderr
     recs = read_metrics(run_dir / "metrics.jsonl")
     assert [r["step"] for r in recs if r["peer"] == 0] == list(range(step + 2))

@@ -1,20 +1,26 @@
 """Failure paths of the distributed runtime beyond a fault in a step: a restart before any checkpoint, a
 fault while checkpointing and while restoring, a crash between the peer files and the manifest, a slow
-but live peer, escalation after max_bad_messages, and checkpoints that belong to another run."""
+but live peer, escalation after max_bad_messages, checkpoints that belong to another run, and a
+coordinator that is itself slow (stalled past the heartbeat timeout, late to answer a HELLO)."""
 from __future__ import annotations
 
 import json
 import re
+import threading
 import time
 from pathlib import Path
 
 import pytest
+import zmq
 
 from coteach.runtime import coordinator as coordinator_module
+from coteach.runtime import protocol
 from coteach.runtime.checkpoint import CheckpointError, read_latest, step_dir
 from coteach.runtime.coordinator import RunFailed
 from coteach.runtime.local import LocalRuntime
 from coteach.runtime.metrics import read_metrics
+from coteach.runtime.peer_process import EXIT_REJECTED, PeerOptions, run_peer
+from launcher.worker import build_from_config_text
 from tests.launcher.procs import assert_none_left
 from tests.runtime.test_distributed import Recorder, assert_gone, losses, run_distributed, run_local, toy_config
 from tests.runtime.toy_helpers import toy_run, toy_task
@@ -57,34 +63,23 @@ def test_a_fault_while_checkpointing_falls_back_to_the_previous_checkpoint(tmp_p
     assert read_latest(tmp_path / "run").step == 30
 
 
-class WallClock(Recorder):
-    """Events with their wall-clock time too (a peer's drill logs the moment it acts as time.time())."""
-
-    def __init__(self):
-        super().__init__()
-        self.wall: list[tuple[float, str]] = []
-
-    def on_event(self, event):
-        super().on_event(event)
-        self.wall.append((time.time(), event.text))
-
-
 def test_a_peer_that_never_acks_a_checkpoint_is_faulted_within_the_checkpoint_timeout(tmp_path, clean):
     """Peer 1 hangs on the CKPT of step 10 (a busy loop: its heartbeats go on, so only the ACK wait can
     catch it): faulted after runtime.checkpoint_timeout_s, step 10 never committed, step 5 restored."""
-    timeout = 4.0
-    rec = WallClock()
+    timeout = 10.0  # every checkpoint round has it: a slow fsync of a healthy peer must stay well inside
+    rec = Recorder()
     cfg = toy_config(checkpoint_every=5, max_restarts=1, faults=["hang:1:10@ckpt"], checkpoint_timeout_s=timeout)
     result = run_distributed(cfg, tmp_path / "run", observer=rec)
     assert result.steps_done == 30
-    faults = [(t, e) for t, e in rec.wall if e.startswith("fault")]
+    faults = [(t, e) for t, e in rec.events if e.startswith("fault")]
     assert [e for _, e in faults] == [f"fault: peer 1 at step 10: no ACK within the checkpoint timeout of "
                                       f"{timeout:.1f} s (runtime.checkpoint_timeout_s; hung?)"]
     log = (tmp_path / "run" / "logs" / "peer1.log").read_text()
-    acted = float(re.search(r"fault drill hang at step 10 \(ckpt\) t=([\d.]+)", log).group(1))
-    # the wait starts when the CKPTs go out, before the drill acts (by as much as a starved peer takes to read
-    # its CKPT: the floor's 2 s); the ceiling allows for a loaded machine
-    assert timeout - 2.0 <= faults[0][0] - acted <= timeout + 5.0, faults[0][0] - acted
+    assert re.search(r"fault drill hang at step 10 \(ckpt\) t=[\d.]+", log), log
+    # the CKPTs go out after the coordinator reported step 10, the last step before the fault: the wait is
+    # at least the timeout after it; the ceiling allows for a loaded machine
+    reported = max(t for t, _ in rec.steps if t < faults[0][0])
+    assert timeout <= faults[0][0] - reported <= timeout + 5.0, faults[0][0] - reported
     assert _events(rec, "restart") == ["restart 1/1: incarnation 1, continuing at step 5"]
     assert _events(rec, "peers restored") == ["peers restored from step 5"]
     assert losses(read_metrics(tmp_path / "run" / "metrics.jsonl")) == clean
@@ -239,3 +234,54 @@ def test_resume_before_the_first_checkpoint_starts_over(tmp_path):
     run = toy_run()
     rt = LocalRuntime(toy_task(run), run, tmp_path / "fresh", run_id="r", config_hash="h")
     assert rt.train(steps=3, resume=True).steps_done == 3
+
+
+class Stall(Recorder):
+    """The coordinator itself stops for ``seconds`` after step ``at`` (the observer runs in its thread)."""
+
+    def __init__(self, at: int, seconds: float):
+        super().__init__()
+        self.at, self.seconds = at, seconds
+
+    def on_step(self, plan, records):
+        super().on_step(plan, records)
+        if plan.step == self.at:
+            time.sleep(self.seconds)
+
+
+def test_a_coordinator_that_stalls_past_the_heartbeat_timeout_faults_no_live_peer(tmp_path):
+    """While it is busy (an fsync, a loaded host) its peers' PINGs wait unread: it reads what is queued
+    before it judges anyone, so the run goes on with no fault and no restart."""
+    cfg = toy_config(heartbeat_timeout_s=2.0, max_restarts=0)
+    rec = Stall(at=5, seconds=4.0)
+    result = run_distributed(cfg, tmp_path / "run", steps=12, observer=rec)
+    assert result.steps_done == 12
+    assert [e for _, e in rec.events if e.startswith("fault")] == []
+    assert_gone([p["pid"] for p in rec.peers])
+
+
+def test_a_worker_whose_coordinator_answers_its_last_hello_late_is_told_why(tmp_path):
+    """A busy coordinator answers 1.5 s after a HELLO, past the worker's 1 s join timeout: the worker
+    still waits the heartbeat timeout for the answer and exits 2 with the coordinator's reason, not 3
+    ("coordinator lost")."""
+    ctx = zmq.Context()
+    router = ctx.socket(zmq.ROUTER)
+    router.setsockopt(zmq.LINGER, 0)
+    port = router.bind_to_random_port("tcp://127.0.0.1")
+
+    def busy_coordinator() -> None:
+        if router.poll(60_000):
+            rid, *_ = router.recv_multipart()
+            time.sleep(1.5)
+            router.send_multipart([rid, *protocol.reject("the run is in progress", retryable=False)])
+
+    thread = threading.Thread(target=busy_coordinator)
+    thread.start()
+    try:
+        opts = PeerOptions(connect=f"tcp://127.0.0.1:{port}", run_dir=tmp_path, task_name="toy", rank_hint=0,
+                           join_timeout_s=1.0, heartbeat_ivl_s=0.2, heartbeat_timeout_s=10.0)
+        assert run_peer(opts, build_from_config_text) == EXIT_REJECTED
+    finally:
+        thread.join(timeout=60)
+        router.close(0)
+        ctx.term()

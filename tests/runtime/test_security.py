@@ -147,7 +147,11 @@ def test_coordinator_admits_by_key_and_rejects_foreign_keys_on_a_slot(tmp_path):
         intruder = peer_socket(cctx, coord.endpoint, b"intruder", 5.0, intruder_keys)
         socks.append(intruder)
         assert intruder.poll(1500, zmq.POLLOUT) == 0
+        deadline = time.monotonic() + 10  # the authenticator's thread answers on a loaded machine too
+        while auth.gate.denied < 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
         assert auth.gate.denied >= 1
+        assert intruder.poll(0, zmq.POLLOUT) == 0  # still nothing can be sent
         assert not coord.sock.poll(0)
 
         # peer1's key asking for rank 0 gets rank 1
