@@ -89,7 +89,9 @@ class SyntheticSample:
 # --------------------------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
-class _Layer:
+class Layer:
+    """One layer of a scene (also the stereo generator's): an analytic shape and its affine motion."""
+
     kind: str                 # "background" | "ellipse" | "polygon"
     params: tuple             # shape parameters in frame-1 coordinates
     motion: np.ndarray        # [2, 3] frame-1 -> frame-2
@@ -115,7 +117,8 @@ class _Layer:
         return ok
 
 
-def _apply(affine: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def apply_affine(affine: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The [2, 3] ``affine`` applied to the points (x, y) (arrays of one shape, their dtype kept)."""
     a = affine.astype(x.dtype)
     return a[0, 0] * x + a[0, 1] * y + a[0, 2], a[1, 0] * x + a[1, 1] * y + a[1, 2]
 
@@ -131,7 +134,7 @@ def _motion(centre: np.ndarray, shift: np.ndarray, angle: float,
     return fwd, inv
 
 
-def _noise_textures(rng: np.random.Generator, n: int, h: int, w: int) -> np.ndarray:
+def noise_textures(rng: np.random.Generator, n: int, h: int, w: int) -> np.ndarray:
     """``n`` textures: multi-scale coloured value noise plus soft colour blobs, float32 [n, H, W, 3].
 
     All textures are built together (one resize per octave over 3n channels, blobs as one matmul).
@@ -184,7 +187,7 @@ def texture_images(root: str) -> tuple[np.ndarray, ...]:
     return tuple(read_image(f).astype(np.float32) / 255.0 for f in files)
 
 
-def _image_textures(rng: np.random.Generator, n: int, h: int, w: int, root: str) -> np.ndarray:
+def image_textures(rng: np.random.Generator, n: int, h: int, w: int, root: str) -> np.ndarray:
     """``n`` textures cropped from the images of ``root`` at random zooms and gains, float32 [n, H, W, 3]."""
     images = texture_images(root)
     out = np.empty((n, h, w, 3), np.float32)
@@ -212,7 +215,8 @@ def _log_uniform_shift(rng: np.random.Generator, largest: float) -> np.ndarray:
     return magnitude * np.array([math.cos(phi), math.sin(phi)])
 
 
-def _make_layers(cfg: SyntheticConfig, rng: np.random.Generator) -> list[_Layer]:
+def make_layers(cfg: SyntheticConfig, rng: np.random.Generator) -> list[Layer]:
+    """A scene's layers, back to front: the moving background, then ``cfg.layers`` shapes."""
     h, w = cfg.height, cfg.width
     layers = []
     # background: shift + small rotation/zoom, corner displacement about background_motion at most
@@ -226,7 +230,7 @@ def _make_layers(cfg: SyntheticConfig, rng: np.random.Generator) -> list[_Layer]
     else:
         background_shift = rng.uniform(-0.5, 0.5, 2) * bm
     fwd, inv = _motion(centre, background_shift, angle, scale)
-    layers.append(_Layer("background", (), fwd, inv))
+    layers.append(Layer("background", (), fwd, inv))
     side = min(h, w)
     for _ in range(cfg.layers):
         cx, cy = rng.uniform(0.1, 0.9) * w, rng.uniform(0.1, 0.9) * h
@@ -252,15 +256,17 @@ def _make_layers(cfg: SyntheticConfig, rng: np.random.Generator) -> list[_Layer]
         angle = math.radians(rng.uniform(-1, 1) * cfg.max_rotation_deg)
         scale = rng.uniform(cfg.scale_range[0], cfg.scale_range[1])
         fwd, inv = _motion(np.array([cx, cy]), shift, angle, scale)
-        layers.append(_Layer(kind, params, fwd, inv))
+        layers.append(Layer(kind, params, fwd, inv))
     return layers
 
 
-def _outside(x: np.ndarray, y: np.ndarray, h: int, w: int) -> np.ndarray:
+def outside_frame(x: np.ndarray, y: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Whether the points (x, y) fall outside an H x W frame (pixel centres 0..W-1, 0..H-1)."""
     return (x < 0) | (x > w - 1) | (y < 0) | (y > h - 1)
 
 
-def _to_uint8(img: np.ndarray) -> np.ndarray:
+def to_uint8(img: np.ndarray) -> np.ndarray:
+    """A float image in [0, 1] as uint8, rounded."""
     return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
@@ -268,12 +274,12 @@ def make_sample(cfg: SyntheticConfig, index: int) -> SyntheticSample:
     """Render pair ``index`` of the synthetic dataset ``cfg`` (deterministic from seed and index)."""
     h, w = cfg.height, cfg.width
     rng = np.random.default_rng([cfg.seed, index])
-    layers = _make_layers(cfg, rng)
+    layers = make_layers(cfg, rng)
     if cfg.texture == "images":
         assert cfg.texture_root is not None
-        textures = _image_textures(rng, len(layers), h, w, cfg.texture_root)   # [L+1, H, W, 3]
+        textures = image_textures(rng, len(layers), h, w, cfg.texture_root)   # [L+1, H, W, 3]
     else:
-        textures = _noise_textures(rng, len(layers), h, w)
+        textures = noise_textures(rng, len(layers), h, w)
     gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
 
     # frame 1: the textures in place; top1 = index of the topmost layer at each pixel
@@ -281,12 +287,12 @@ def make_sample(cfg: SyntheticConfig, index: int) -> SyntheticSample:
     for k in range(1, len(layers)):
         top1[layers[k].inside(gx, gy)] = k
     # frame 2: inverse mapping of every layer, back to front; top2 likewise
-    bx, by = _apply(layers[0].inverse, gx, gy)
+    bx, by = apply_affine(layers[0].inverse, gx, gy)
     img2 = cv2.remap(textures[0], bx, by, interpolation=cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_REFLECT_101)
     top2 = np.zeros((h, w), np.int64)
     for k in range(1, len(layers)):
-        px, py = _apply(layers[k].inverse, gx, gy)
+        px, py = apply_affine(layers[k].inverse, gx, gy)
         m2 = layers[k].inside(px, py)
         if not m2.any():
             continue
@@ -309,11 +315,11 @@ def make_sample(cfg: SyntheticConfig, index: int) -> SyntheticSample:
 
     # occlusion of frame 1: target out of frame, or inside the frame-2 shape of a layer in front;
     # of frame 2 (w.r.t. frame 1): source out of frame, or inside the frame-1 shape of a front layer
-    occ = _outside(qx, qy, h, w)
-    occ_b = _outside(px, py, h, w)
+    occ = outside_frame(qx, qy, h, w)
+    occ_b = outside_frame(px, py, h, w)
     for j in range(1, len(layers)):
         layer = layers[j]
-        ix, iy = _apply(layer.inverse, qx, qy)
+        ix, iy = apply_affine(layer.inverse, qx, qy)
         occ |= (top1 < j) & layer.inside(ix, iy)
         occ_b |= (top2 < j) & layer.inside(px, py)
 
@@ -322,7 +328,7 @@ def make_sample(cfg: SyntheticConfig, index: int) -> SyntheticSample:
         img1 = np.repeat((img1 @ weights)[..., None], 3, axis=-1)
         img2 = np.repeat((img2 @ weights)[..., None], 3, axis=-1)
     return SyntheticSample(
-        img1=_to_uint8(img1), img2=_to_uint8(img2),
+        img1=to_uint8(img1), img2=to_uint8(img2),
         flow=np.stack([qx - gx, qy - gy], axis=-1).astype(np.float32), occlusion=occ,
         flow_backward=np.stack([px - gx, py - gy], axis=-1).astype(np.float32),
         occlusion_backward=occ_b,

@@ -41,7 +41,7 @@ import cv2
 import numpy as np
 
 from coteach.data import synthetic as flow_synthetic
-from coteach.data.synthetic import _apply, _image_textures, _Layer, _noise_textures, _outside, _to_uint8
+from coteach.data.synthetic import Layer, apply_affine, image_textures, noise_textures, outside_frame, to_uint8
 from coteach.runtime.config import ConfigError, field_with
 from coteach.tasks.stereo.readers import StereoDataset, StereoSample
 
@@ -107,14 +107,14 @@ class StereoSyntheticSample:
     occlusion_right: np.ndarray      # bool [H, W]: right pixel not visible in the left view
 
 
-def _plane_layer(kind: str, params: tuple, a: float, b: float, c: float) -> _Layer:
+def _plane_layer(kind: str, params: tuple, a: float, b: float, c: float) -> Layer:
     """A layer at disparity ``a + b x + c y``: left -> right ``(x, y) -> ((1 - b) x - c y - a, y)``."""
     fwd = np.array([[1.0 - b, -c, -a], [0.0, 1.0, 0.0]])
     inv = np.array([[1.0 / (1.0 - b), c / (1.0 - b), a / (1.0 - b)], [0.0, 1.0, 0.0]])
-    return _Layer(kind, params, fwd, inv)
+    return Layer(kind, params, fwd, inv)
 
 
-def _make_layers(cfg: StereoSyntheticConfig, rng: np.random.Generator) -> list[_Layer]:
+def _make_layers(cfg: StereoSyntheticConfig, rng: np.random.Generator) -> list[Layer]:
     h, w = cfg.height, cfg.width
     tilt = rng.uniform(0.0, cfg.tilt)
     top, slope, rising_left = cfg.background_disparity, cfg.ground_slope, False
@@ -131,7 +131,7 @@ def _make_layers(cfg: StereoSyntheticConfig, rng: np.random.Generator) -> list[_
     far = top + slope * (h - 1) + tilt * (w - 1)
     near = np.sort(rng.uniform(far + cfg.min_gap, cfg.max_disparity, cfg.layers))   # back to front
     # the flow generator's shapes (its motions, also drawn, are replaced by the layers' disparities)
-    shapes = flow_synthetic._make_layers(flow_synthetic.SyntheticConfig(height=h, width=w, layers=cfg.layers),
+    shapes = flow_synthetic.make_layers(flow_synthetic.SyntheticConfig(height=h, width=w, layers=cfg.layers),
                                          rng)[1:]
     return [background] + [_plane_layer(s.kind, s.params, float(d), 0.0, 0.0) for s, d in zip(shapes, near)]
 
@@ -144,19 +144,19 @@ def make_stereo_sample(cfg: StereoSyntheticConfig, index: int) -> StereoSyntheti
     layers = _make_layers(cfg, rng)
     if cfg.texture == "images":
         assert cfg.texture_root is not None
-        textures = _image_textures(rng, len(layers), h, w, cfg.texture_root)
+        textures = image_textures(rng, len(layers), h, w, cfg.texture_root)
     else:
-        textures = _noise_textures(rng, len(layers), h, w)
+        textures = noise_textures(rng, len(layers), h, w)
     gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
 
     top_l = np.zeros((h, w), np.int64)                       # topmost layer on the left view
     for k in range(1, len(layers)):
         top_l[layers[k].inside(gx, gy)] = k
-    bx, by = _apply(layers[0].inverse, gx, gy)               # right view, back to front
+    bx, by = apply_affine(layers[0].inverse, gx, gy)               # right view, back to front
     right = cv2.remap(textures[0], bx, by, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
     top_r = np.zeros((h, w), np.int64)
     for k in range(1, len(layers)):
-        px, py = _apply(layers[k].inverse, gx, gy)
+        px, py = apply_affine(layers[k].inverse, gx, gy)
         inside = layers[k].inside(px, py)
         if not inside.any():
             continue
@@ -170,11 +170,11 @@ def make_stereo_sample(cfg: StereoSyntheticConfig, index: int) -> StereoSyntheti
     inv = np.stack([layer.inverse for layer in layers]).astype(np.float32)[top_r]
     qx = fwd[..., 0, 0] * gx + fwd[..., 0, 1] * gy + fwd[..., 0, 2]   # left pixel's match on the right
     px = inv[..., 0, 0] * gx + inv[..., 0, 1] * gy + inv[..., 0, 2]   # right pixel's source on the left
-    occ = _outside(qx, gy, h, w)
-    occ_r = _outside(px, gy, h, w)
+    occ = outside_frame(qx, gy, h, w)
+    occ_r = outside_frame(px, gy, h, w)
     for j in range(1, len(layers)):
         layer = layers[j]
-        ix, iy = _apply(layer.inverse, qx, gy)
+        ix, iy = apply_affine(layer.inverse, qx, gy)
         occ |= (top_l < j) & layer.inside(ix, iy)
         occ_r |= (top_r < j) & layer.inside(px, gy)
 
@@ -185,7 +185,7 @@ def make_stereo_sample(cfg: StereoSyntheticConfig, index: int) -> StereoSyntheti
         left = np.repeat((left @ weights)[..., None], 3, axis=-1)
         right = np.repeat((right @ weights)[..., None], 3, axis=-1)
     return StereoSyntheticSample(
-        left=_to_uint8(left), right=_to_uint8(right),
+        left=to_uint8(left), right=to_uint8(right),
         disparity=(gx - qx).astype(np.float32), occlusion=occ,
         disparity_right=(px - gx).astype(np.float32), occlusion_right=occ_r)
 
