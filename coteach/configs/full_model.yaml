@@ -9,12 +9,11 @@
 # networks on pairs textured from real frames (texture_root: a folder of KITTI and DAVIS frames, never an
 # evaluation image), a third grey, with log-uniform motions to 80 px (KITTI's tail), self-supervision on
 # in their last epochs (stage 4, polish: from its start, at a lower rate). Measured on a 2-core VM: stage 1
-# ~1.5 s/step, stages 2-4 ~4-6 s/step per pinned core (BENCHMARKS.md). The shipped weights: stage 2 stopped
-# at step 473 of 500, stage 3 run from it (init_from) and stopped at step 555 of 700, stage 4 run from that
-# (all 600 steps); network 1's weights averaged over stage 4's steps 450-600 (the recipe.json beside the weights).
-# Those networks centred their features with one mean per sample (model.center_channels: false, as their
-# recorded config says); a rerun of this recipe centres each channel (the default since 2026-12-18), with
-# which both networks of stage 1 leave the zero-flow plateau within 100 steps (docs/decisions.md).
+# ~1.5-1.9 s/step, stages 2-4 ~6 s/step per pinned core, ~11-12 s/step with self-supervision
+# (BENCHMARKS.md). The shipped weights: this recipe (each channel centred, model.center_channels: true)
+# with stages 1-3 run in full and stage 4 stopped at step 451 of 600; network 1's weights averaged over
+# stage 4's steps 350-451 (the recipe.json beside the weights). Both networks of stage 1 leave the
+# zero-flow plateau within 100 steps with the centring (docs/decisions.md).
 task: flow
 seed: 1
 batch_size: 4

@@ -33,7 +33,7 @@ runtime:
   curve: false
   keys_dir: null
   faults: []
-init_from: runs/full_model_s3
+init_from: runs/full_model_c/stage3-refine
 model:
   fmm: true
   cmm: true
@@ -54,6 +54,7 @@ model:
   - 32
   context: true
   normalize_features: true
+  center_channels: true
   fmm_self_features: normalized
   output_level: 2
 loss:
