@@ -8,7 +8,7 @@
 # barely does (benchmarks/photometric_gradient.py, docs/decisions.md). Stages 2-4 (192x320) refine both
 # networks on pairs textured from real frames (texture_root: a folder of KITTI and DAVIS frames, never an
 # evaluation image), a third grey, with log-uniform motions to 80 px (KITTI's tail), self-supervision on
-# in their last epochs (stage 4, polish: from its start, at a lower rate). Measured on a 2-core VM: stage 1
+# in their last epochs (stage 4, polish: from its second epoch, lambda2 being per epoch, at a lower rate). Measured on a 2-core VM: stage 1
 # ~1.5-1.9 s/step, stages 2-4 ~6 s/step per pinned core, ~11-12 s/step with self-supervision
 # (BENCHMARKS.md). The shipped weights: this recipe (each channel centred, model.center_channels: true)
 # with stages 1-3 run in full and stage 4 stopped at step 451 of 600; network 1's weights averaged over
