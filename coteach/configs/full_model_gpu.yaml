@@ -7,8 +7,9 @@
 # Stage 1 is configs/full_model.yaml's (128x128, noise textures; both networks leave the zero-flow plateau
 # within ~100 steps); stage 2 renders 256x832 pairs textured from real frames (texture_root, never an
 # evaluation image), a third grey, with log-uniform motions to 160 px (KITTI's tail at this size) and
-# self-supervision in its last 30 %. Both peers share the host's GPU when it has one (peer i on GPU
-# i mod count, docs/cluster.md).
+# self-supervision in its last 30 %, each pair re-recorded by a random camera response (contrast,
+# brightness, tone curve, blur; configs/full_model.yaml's stage 5, here from the start of stage 2).
+# Both peers share the host's GPU when it has one (peer i on GPU i mod count, docs/cluster.md).
 task: flow
 seed: 1
 batch_size: 8
@@ -45,4 +46,5 @@ stages:
     data:
       synthetic: {height: 256, width: 832, layers: 4, max_translation: 60.0, background_motion: 160.0,
                   motion_distribution: log, texture: images, texture_root: ../shared/data/frames,
-                  grey_fraction: 0.33, seed: 2}
+                  grey_fraction: 0.33, seed: 2, contrast_range: [0.4, 1.6], gain_range: [0.7, 1.3],
+                  gamma_range: [0.7, 1.4], blur_fraction: 0.5, blur_sigma_max: 1.5}

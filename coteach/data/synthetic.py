@@ -22,7 +22,13 @@ Textures (``texture``): ``noise`` (procedural multi-scale colour noise with soft
 frames of one's own footage), with a random colour gain per layer, so the pairs carry real image
 statistics. The folder's images are read once per process (in sorted name order).
 
-Everything is deterministic from ``(cfg.seed, index)`` (``np.random.default_rng([seed, index])``) and,
+Appearance (``contrast_range``, ``gain_range``, ``gamma_range``, ``blur_fraction``; identity by default):
+one camera response per pair, applied to both frames alike, so that a network meets the spread of
+contrast, brightness, tone curve and sharpness of real cameras (the rendered textures alone are sharper
+and of higher contrast than most real frames; docs/decisions.md). The flow and occlusion are unchanged.
+
+Everything is deterministic from ``(cfg.seed, index)`` (``np.random.default_rng([seed, index])``; the
+appearance draws come from their own stream, ``[seed, index, 1]``, so that they change nothing else) and,
 with ``texture: images``, the folder's contents.
 """
 from __future__ import annotations
@@ -61,12 +67,24 @@ class SyntheticConfig:
     texture_root: Optional[str] = field_with(None, help="texture: images - a folder of images to crop from")
     grey_fraction: float = field_with(0.0, bounds=(0.0, 1.0),
                                       help="share of pairs rendered in grey (like Middlebury's, KITTI 2012's)")
+    # the camera's response, one draw per pair, the same for both frames (see apply_appearance)
+    contrast_range: tuple[float, float] = field_with(
+        (1.0, 1.0), bounds=(0.01, 100.0), help="factor on each pair's deviation from its mean grey, "
+                                                "log-uniform in [low, high]")
+    gain_range: tuple[float, float] = field_with((1.0, 1.0), bounds=(0.01, 100.0),
+                                                 help="multiplicative brightness, log-uniform")
+    gamma_range: tuple[float, float] = field_with((1.0, 1.0), bounds=(0.01, 100.0),
+                                                  help="exponent on [0, 1] intensities, log-uniform")
+    blur_fraction: float = field_with(0.0, bounds=(0.0, 1.0),
+                                      help="share of pairs softened by a Gaussian blur (a camera's optics)")
+    blur_sigma_max: float = field_with(1.5, bounds=(0.0, 20.0), help="its sigma, uniform in (0, max] px")
     seed: int = 0
 
     def validate(self) -> None:
-        lo_hi = self.scale_range
-        if len(lo_hi) != 2 or lo_hi[0] > lo_hi[1]:
-            raise ConfigError(f"scale_range: expected [low, high] with low <= high, got {list(lo_hi)}")
+        for name in ("scale_range", "contrast_range", "gain_range", "gamma_range"):
+            lo_hi = getattr(self, name)
+            if len(lo_hi) != 2 or lo_hi[0] > lo_hi[1]:
+                raise ConfigError(f"{name}: expected [low, high] with low <= high, got {list(lo_hi)}")
         if self.texture == "images" and not self.texture_root:
             raise ConfigError("texture_root: texture 'images' needs texture_root, a folder of images "
                               "(for example ../shared/data/frames)")
@@ -270,6 +288,42 @@ def to_uint8(img: np.ndarray) -> np.ndarray:
     return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
+def _log_uniform(rng: np.random.Generator, lo_hi: tuple[float, float]) -> float:
+    lo, hi = lo_hi
+    return lo if lo == hi else math.exp(rng.uniform(math.log(lo), math.log(hi)))
+
+
+def has_appearance(cfg: SyntheticConfig) -> bool:
+    """Whether ``cfg`` asks for any appearance change (else :func:`apply_appearance` is the identity)."""
+    return (cfg.contrast_range != (1.0, 1.0) or cfg.gain_range != (1.0, 1.0)
+            or cfg.gamma_range != (1.0, 1.0) or (cfg.blur_fraction > 0 and cfg.blur_sigma_max > 0))
+
+
+def apply_appearance(cfg: SyntheticConfig, index: int, img1: np.ndarray,
+                     img2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pair ``index``'s camera response on two float images ``[H, W, 3]`` in [0, 1] (both alike).
+
+    In turn: the deviation from the pair's mean grey times ``contrast``, times ``gain``, clipped to [0, 1],
+    raised to ``gamma``, and (for a ``blur_fraction`` of pairs) a Gaussian blur of sigma in
+    ``(0, blur_sigma_max]``. Drawn from ``default_rng([seed, index, 1])``.
+    """
+    rng = np.random.default_rng([cfg.seed, index, 1])
+    contrast = _log_uniform(rng, cfg.contrast_range)
+    gain = _log_uniform(rng, cfg.gain_range)
+    gamma = _log_uniform(rng, cfg.gamma_range)
+    sigma = rng.uniform(0.0, cfg.blur_sigma_max) if rng.random() < cfg.blur_fraction else 0.0
+    mean = 0.5 * (img1.mean() + img2.mean())
+    out = []
+    for img in (img1, img2):
+        x = np.clip(((img - mean) * contrast + mean) * gain, 0.0, 1.0).astype(np.float32)
+        if gamma != 1.0:
+            x = np.power(x, np.float32(gamma))
+        if sigma > 0.05:
+            x = cv2.GaussianBlur(x, (0, 0), sigmaX=sigma, borderType=cv2.BORDER_REFLECT_101)
+        out.append(x)
+    return out[0], out[1]
+
+
 def make_sample(cfg: SyntheticConfig, index: int) -> SyntheticSample:
     """Render pair ``index`` of the synthetic dataset ``cfg`` (deterministic from seed and index)."""
     h, w = cfg.height, cfg.width
@@ -327,6 +381,8 @@ def make_sample(cfg: SyntheticConfig, index: int) -> SyntheticSample:
         weights = np.array([0.299, 0.587, 0.114], np.float32)
         img1 = np.repeat((img1 @ weights)[..., None], 3, axis=-1)
         img2 = np.repeat((img2 @ weights)[..., None], 3, axis=-1)
+    if has_appearance(cfg):
+        img1, img2 = apply_appearance(cfg, index, img1, img2)
     return SyntheticSample(
         img1=to_uint8(img1), img2=to_uint8(img2),
         flow=np.stack([qx - gx, qy - gy], axis=-1).astype(np.float32), occlusion=occ,

@@ -121,3 +121,48 @@ def test_log_motion_has_a_long_tail_and_keeps_the_uniform_pairs_unchanged():
     again = make_sample(log, 5)
     np.testing.assert_array_equal(again.flow, make_sample(log, 5).flow)    # deterministic
     np.testing.assert_array_equal(make_sample(base, 3).flow, uniform_before.flow)
+
+
+def test_appearance_is_one_camera_response_per_pair_and_changes_nothing_else():
+    plain = SyntheticConfig(height=48, width=64, layers=2, seed=7)
+    cam = dataclasses.replace(plain, contrast_range=(0.4, 1.6), gain_range=(0.7, 1.3), gamma_range=(0.7, 1.4),
+                              blur_fraction=0.5)
+    sharp = dataclasses.replace(cam, blur_fraction=0.0)       # the same draws, never blurred
+    stds, blurred = [], 0
+    for i in range(24):
+        a, b, c = make_sample(plain, i), make_sample(cam, i), make_sample(sharp, i)
+        assert np.array_equal(a.flow, b.flow) and np.array_equal(a.occlusion, b.occlusion)
+        assert np.array_equal(a.flow_backward, b.flow_backward)
+        assert not np.array_equal(a.img1, c.img1)
+        np.testing.assert_array_equal(b.img2, make_sample(cam, i).img2)             # deterministic
+        stds.append(c.img1.std() / a.img1.std())
+        if not np.array_equal(b.img1, c.img1):                                      # softened
+            assert _gradient(b.img1) < _gradient(c.img1) and _gradient(b.img2) < _gradient(c.img2)
+            blurred += 1
+    stds = np.array(stds)
+    # contrast spreads both ways around the plain render's (log-uniform 0.4-1.6, then gain, clipping and
+    # gamma; measured 0.34 - 1.21 on these 24 pairs, 9 of them blurred)
+    assert stds.min() < 0.7 and stds.max() > 1.1, stds
+    assert 6 <= blurred <= 18                                   # about half of the pairs
+
+
+def _gradient(img: np.ndarray) -> float:
+    return float(np.abs(np.diff(img.astype(float), axis=1)).mean())
+
+
+def test_appearance_is_the_same_for_both_frames_and_its_default_is_the_identity():
+    from coteach.data.synthetic import apply_appearance, has_appearance
+
+    plain = SyntheticConfig(height=32, width=48, layers=1, seed=2)
+    assert not has_appearance(plain)
+    cam = dataclasses.replace(plain, contrast_range=(1.5, 1.5), gain_range=(0.8, 0.8), gamma_range=(2.0, 2.0))
+    assert has_appearance(cam)
+    rng = np.random.default_rng(0)
+    img = rng.uniform(0.2, 0.8, (32, 48, 3)).astype(np.float32)
+    a, b = apply_appearance(cam, 0, img, img.copy())
+    np.testing.assert_array_equal(a, b)                                  # one response for both frames
+    mean = img.mean()
+    expected = np.clip(((img - mean) * 1.5 + mean) * 0.8, 0, 1) ** 2.0  # contrast, gain, clip, gamma
+    np.testing.assert_allclose(a, expected, atol=1e-5)
+    with pytest.raises(ConfigError, match="contrast_range"):
+        from_mapping(SyntheticConfig, {"contrast_range": [1.5, 0.5]})

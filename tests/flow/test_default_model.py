@@ -33,8 +33,9 @@ def test_the_package_ships_small_default_weights_with_their_recipe():
 def test_default_weights_beat_zero_flow_on_middlebury_rubberwhale():
     """Middlebury RubberWhale (colour, GT known): finite flow of the input's shape, and an AEPE below
     zero flow's (the default weights are not on the zero-flow plateau). RubberWhale moves under 3 px, the
-    full network's weakest regime: measured 0.70 vs zero flow 1.26 (the stage-3 weights shipped before:
-    1.08; a single stage-4 checkpoint chosen on the large-motion validation pairs alone: 1.37), so a
+    full network's weakest regime: measured 0.56 vs zero flow 1.26 (the stage-4 weights shipped before:
+    0.69; the stage-3 ones before them: 1.08; a single stage-4 checkpoint chosen on the large-motion
+    validation pairs alone: 1.37), so a
     default 20 % better than zero flow, as the 2-level network it replaced was."""
     if not PAIR.is_dir():
         pytest.skip(f"real Middlebury pair not found at {PAIR} (set COTEACH_DATA)")
@@ -51,6 +52,34 @@ def test_default_weights_beat_zero_flow_on_middlebury_rubberwhale():
     pred = flow[0].permute(1, 2, 0).numpy()
     ours, zero = aepe(pred, gt, known), aepe(np.zeros_like(gt), gt, known)
     assert ours < 0.8 * zero, (ours, zero)
+
+
+SINTEL = DATA / "sintel" / "training"
+
+
+def test_the_default_weights_hold_their_flow_when_the_camera_s_contrast_rises():
+    """Sintel alley_1 final re-recorded with 1.2x and 1.4x its contrast (benchmarks/appearance.py's change):
+    the AEPE stays within 1.75x of the pair's as recorded. Measured: 0.73 / 0.92 / 1.14 (1.57x); the
+    weights before the recipe's appearance stage 0.79 / 2.05 / 4.27 (5.4x; DIS fast 0.51 / 0.55 / 0.58)."""
+    if not (SINTEL / "final" / "alley_1").is_dir():
+        pytest.skip(f"real Sintel alley_1 not found under {SINTEL} (set COTEACH_DATA)")
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from appearance import recorded_with_contrast
+
+    from coteach.data.formats import read_flo
+    from coteach.eval.metrics import aepe
+
+    img1 = read_image(SINTEL / "final" / "alley_1" / "frame_0002.png")
+    img2 = read_image(SINTEL / "final" / "alley_1" / "frame_0003.png")
+    gt = read_flo(SINTEL / "flow" / "alley_1" / "frame_0002.flo")
+    trained = load_default()
+    errors = []
+    for factor in (1.0, 1.2, 1.4):
+        a, b = recorded_with_contrast(img1, img2, factor)
+        with torch.no_grad():
+            flow = predict_flow(trained.model, images_to_tensor(a[None], "cpu"), images_to_tensor(b[None], "cpu"))
+        errors.append(aepe(flow[0].permute(1, 2, 0).numpy(), gt, np.ones(gt.shape[:2], bool)))
+    assert max(errors[1:]) < 1.75 * errors[0], errors
 
 
 def test_the_default_weights_are_the_paper_s_full_network():

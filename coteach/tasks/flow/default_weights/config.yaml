@@ -2,14 +2,14 @@ task: flow
 seed: 1
 batch_size: 4
 schedule:
-  epochs: 6
+  epochs: 3
   epoch_size: 100
   tau: 0.8
   tk_fraction: 0.1
-  lambda2_max: 0.15
-  lambda2_start: 0.0
-  lambda2_ramp: 0.1
-  lr: 6.0e-05
+  lambda2_max: 0.0
+  lambda2_start: 0.4
+  lambda2_ramp: 0.2
+  lr: 0.0001
   lr_decay: 0.9
 runtime:
   kind: distributed
@@ -18,7 +18,7 @@ runtime:
   threads: 1
   device: cpu
   pin_cores: true
-  checkpoint_every: 50
+  checkpoint_every: 100
   max_restarts: 2
   transport: ipc
   bind: null
@@ -33,7 +33,7 @@ runtime:
   curve: false
   keys_dir: null
   faults: []
-init_from: runs/full_model_c/stage3-refine
+init_from: runs/full_model_c/stage4-polish
 model:
   fmm: true
   cmm: true
@@ -91,7 +91,18 @@ data:
     texture: images
     texture_root: ../shared/data/frames
     grey_fraction: 0.33
-    seed: 4
+    contrast_range:
+    - 0.4
+    - 1.6
+    gain_range:
+    - 0.7
+    - 1.3
+    gamma_range:
+    - 0.7
+    - 1.4
+    blur_fraction: 0.5
+    blur_sigma_max: 1.5
+    seed: 5
   root: null
   resize: null
   crop: null
