@@ -1,17 +1,20 @@
 """How a flow network's error moves with the camera: AEPE under a global change of contrast.
 
-    .venv/bin/python benchmarks/appearance.py [--checkpoint RUN_OR_MANIFEST[:PEER] ...] [--no-default]
-        [--factors 0.5 0.7 1.0 1.2 1.4] [--datasets synthetic middlebury ...] [--synthetic-count 16]
-        [--baseline dis-fast] [--json OUT]
+    .venv/bin/python benchmarks/appearance.py [--checkpoint RUN_OR_MANIFEST[:PEER] ...] [--weights FOLDER ...]
+        [--no-default] [--factors 0.5 0.7 1.0 1.2 1.4] [--datasets synthetic middlebury ...]
+        [--synthetic-count 16] [--synthetic-seed 0] [--baseline dis-fast] [--json OUT]
 
 Every pair is re-recorded as by a camera of another contrast: each frame's deviation from the pair's mean
 intensity times the factor, clipped to [0, 1] (both frames alike, the ground truth unchanged), then scored
 as ``coteach eval`` scores it (``benchmarks/accuracy.py``'s datasets; the ones absent here are skipped and
-named). The networks: the default weights (unless ``--no-default``) and each ``--checkpoint``; with
+named). The networks: the default weights (unless ``--no-default``), each ``--checkpoint`` and each
+``--weights`` folder (one laid out as the default weights are: weights.pt, config.yaml, recipe.json); with
 ``--baseline`` an OpenCV method too, for scale. A flow network should be nearly indifferent to such a
 change; the default weights' recipe added its ``appearance`` stage after the networks of its first four
 stages were found not to be (docs/decisions.md). The synthetic pairs are the default weights' own
-validation generator with its appearance draws switched off, the same pairs for every network.
+validation generator with its appearance draws switched off and its seed set to ``--synthetic-seed``: the
+same pairs for every network of one invocation, and for invocations whose default weights' runs differ in
+their seed and camera only (stages 2-5 of configs/full_model.yaml).
 
 Prints one table per method (rows: datasets; columns: factors; last column the worst AEPE over the
 factors divided by the AEPE at factor 1) and, last, one JSON line (also written to ``--json``).
@@ -30,7 +33,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from coteach.data.base import DatasetError  # noqa: E402
-from coteach.tasks.flow.tools import FlowTools  # noqa: E402
+from coteach.tasks.flow.default_model import load_default  # noqa: E402
+from coteach.tasks.flow.tools import FlowTools, network  # noqa: E402
 
 DATASETS = ("synthetic", "middlebury", "sintel-clean", "sintel-final", "kitti2012", "chairs")
 
@@ -50,10 +54,10 @@ def with_contrast(predict, factor: float):
     return run
 
 
-def plain_synthetic(data_config):
-    """``data_config`` with the synthetic generator's appearance draws switched off."""
+def plain_synthetic(data_config, seed: int):
+    """``data_config`` with the synthetic generator's appearance draws switched off and its seed ``seed``."""
     synthetic = dataclasses.replace(data_config.synthetic, contrast_range=(1.0, 1.0), gain_range=(1.0, 1.0),
-                                    gamma_range=(1.0, 1.0), blur_fraction=0.0)
+                                    gamma_range=(1.0, 1.0), blur_fraction=0.0, seed=seed)
     return dataclasses.replace(data_config, synthetic=synthetic)
 
 
@@ -61,10 +65,13 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--checkpoint", action="append", default=[],
                    help="a run folder or manifest, optionally :PEER (repeatable)")
+    p.add_argument("--weights", action="append", default=[],
+                   help="a folder laid out as the default weights are (repeatable)")
     p.add_argument("--no-default", action="store_true", help="leave out the default weights")
     p.add_argument("--factors", type=float, nargs="+", default=[0.5, 0.7, 1.0, 1.2, 1.4])
     p.add_argument("--datasets", nargs="+", default=list(DATASETS), choices=DATASETS)
     p.add_argument("--synthetic-count", type=int, default=16)
+    p.add_argument("--synthetic-seed", type=int, default=0, help="the synthetic pairs' generator seed")
     p.add_argument("--baseline", choices=("dis", "dis-fast", "farneback"), help="an OpenCV method beside them")
     p.add_argument("--json", help="also write the JSON line to this file")
     args = p.parse_args(argv)
@@ -77,9 +84,11 @@ def main(argv=None) -> int:
         if not (path and peer.isdigit()):
             path, peer = spec, ""
         methods.append((spec, tools.load(path, int(peer) if peer else None)))
+    for folder in args.weights:
+        methods.append((folder, network(load_default(folder=Path(folder)))))
     if not methods:
-        p.error("nothing to measure: give --checkpoint or leave the default weights in")
-    synthetic_config = plain_synthetic(tools.load(None, None).data_config)
+        p.error("nothing to measure: give --checkpoint or --weights, or leave the default weights in")
+    synthetic_config = plain_synthetic(tools.load(None, None).data_config, args.synthetic_seed)
     samples, skipped = {}, {}
     for name in args.datasets:
         try:
@@ -105,7 +114,7 @@ def main(argv=None) -> int:
             worst = max(row.values()) / row["1"]
             print(f"| {name} | " + " | ".join(f"{v:.2f}" for v in row.values()) + f" | {worst:.2f} |")
     line = json.dumps({"factors": args.factors, "aepe": results, "skipped": skipped,
-                       "synthetic_count": args.synthetic_count})
+                       "synthetic_count": args.synthetic_count, "synthetic_seed": args.synthetic_seed})
     print(line)
     if args.json:
         Path(args.json).write_text(line + "\n", encoding="utf-8")

@@ -31,9 +31,11 @@ def test_the_contrast_change_is_about_the_pair_mean_alike_for_both_frames_and_cl
 
 @pytest.mark.timeout(600)
 def test_a_miniature_run_prints_every_row_and_the_json(tmp_path, capsys):
+    from coteach.tasks.flow.default_model import DEFAULT_DIR
+
     out = tmp_path / "a.json"
     assert appearance.main(["--datasets", "synthetic", "--synthetic-count", "2", "--factors", "1", "1.4",
-                            "--baseline", "dis-fast", "--json", str(out)]) == 0
+                            "--weights", str(DEFAULT_DIR), "--baseline", "dis-fast", "--json", str(out)]) == 0
     text = capsys.readouterr().out
     assert "default weights: AEPE with the contrast times" in text and "dis-fast:" in text
     data = json.loads(out.read_text())
@@ -42,5 +44,8 @@ def test_a_miniature_run_prints_every_row_and_the_json(tmp_path, capsys):
         row = data["aepe"][method]["synthetic"]
         assert set(row) == {"1", "1.4"} and all(np.isfinite(v) and v >= 0 for v in row.values())
     assert f"| synthetic | {data['aepe']['dis-fast']['synthetic']['1']:.2f} |" in text
+    # the same weights through --weights: the same pairs, the same figures
+    assert data["aepe"][str(DEFAULT_DIR)] == data["aepe"]["default weights"]
+    assert data["aepe"]["default weights"]["synthetic"]["1.4"] != data["aepe"]["default weights"]["synthetic"]["1"]
     with pytest.raises(SystemExit):
         appearance.main(["--factors", "0.5", "2"])                              # no reference factor
