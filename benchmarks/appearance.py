@@ -78,7 +78,8 @@ def main(argv=None) -> int:
     if 1.0 not in args.factors:
         p.error("--factors must include 1.0 (the recorded pairs, the reference of the last column)")
     tools = FlowTools()
-    methods = [] if args.no_default else [("default weights", tools.load(None, None))]
+    default = tools.load(None, None)           # its generator gives the synthetic pairs in any case
+    methods = [] if args.no_default else [("default weights", default)]
     for spec in args.checkpoint:
         path, _, peer = spec.rpartition(":")
         if not (path and peer.isdigit()):
@@ -88,7 +89,7 @@ def main(argv=None) -> int:
         methods.append((folder, network(load_default(folder=Path(folder)))))
     if not methods:
         p.error("nothing to measure: give --checkpoint or --weights, or leave the default weights in")
-    synthetic_config = plain_synthetic(tools.load(None, None).data_config, args.synthetic_seed)
+    synthetic_config = plain_synthetic(default.data_config, args.synthetic_seed)
     samples, skipped = {}, {}
     for name in args.datasets:
         try:

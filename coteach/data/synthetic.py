@@ -304,8 +304,9 @@ def apply_appearance(cfg: SyntheticConfig, index: int, img1: np.ndarray,
     """Pair ``index``'s camera response on two float images ``[H, W, 3]`` in [0, 1] (both alike).
 
     In turn: the deviation from the pair's mean grey times ``contrast``, times ``gain``, clipped to [0, 1],
-    raised to ``gamma``, and (for a ``blur_fraction`` of pairs) a Gaussian blur of sigma in
-    ``(0, blur_sigma_max]``. Drawn from ``default_rng([seed, index, 1])``.
+    raised to ``gamma``, and (for a ``blur_fraction`` of pairs) a Gaussian blur of sigma drawn uniformly in
+    ``(0, blur_sigma_max]`` (not applied below 0.05 px, where it would move no uint8 value). Drawn from
+    ``default_rng([seed, index, 1])``.
     """
     rng = np.random.default_rng([cfg.seed, index, 1])
     contrast = _log_uniform(rng, cfg.contrast_range)

@@ -155,10 +155,15 @@ def test_appearance_is_the_same_for_both_frames_and_its_default_is_the_identity(
 
     plain = SyntheticConfig(height=32, width=48, layers=1, seed=2)
     assert not has_appearance(plain)
-    cam = dataclasses.replace(plain, contrast_range=(1.5, 1.5), gain_range=(0.8, 0.8), gamma_range=(2.0, 2.0))
-    assert has_appearance(cam)
     rng = np.random.default_rng(0)
     img = rng.uniform(0.2, 0.8, (32, 48, 3)).astype(np.float32)
+    other = rng.uniform(0.0, 1.0, (32, 48, 3)).astype(np.float32)
+    for index in range(8):                                  # the default ranges change no pixel of any pair
+        same1, same2 = apply_appearance(plain, index, img, other)
+        np.testing.assert_allclose(same1, img, atol=1e-6)
+        np.testing.assert_allclose(same2, other, atol=1e-6)
+    cam = dataclasses.replace(plain, contrast_range=(1.5, 1.5), gain_range=(0.8, 0.8), gamma_range=(2.0, 2.0))
+    assert has_appearance(cam)
     a, b = apply_appearance(cam, 0, img, img.copy())
     np.testing.assert_array_equal(a, b)                                  # one response for both frames
     mean = img.mean()
