@@ -13,8 +13,12 @@ config's data, then profiles ``--steps`` steps with ``torch.profiler`` and split
 - the optimiser (Adam), and everything else (element-wise losses, smoothness, copies, ...).
 
 The floor is the step's FLOPs (``torch.utils.flop_counter``: convolutions and matrix products,
-forward and backward) at the one-core GEMM rate measured here (a 2048x2048 float32 matmul).
-Prints a table and, last, one JSON line.
+forward and backward, counted with oneDNN's convolution backward so that they are the network's own)
+at the one-core GEMM rate measured here (a 2048x2048 float32 matmul).
+
+The unprofiled step is timed in turns with the convolutions' weight gradient as coteach computes it
+(:mod:`coteach.tasks.flow.conv`, nine matrix products) and as oneDNN does (plain ``nn.Conv2d``), best
+of ``--steps`` each, and their ratio printed. Prints a table and, last, one JSON line.
 """
 from __future__ import annotations
 
@@ -35,6 +39,7 @@ sys.path.insert(0, str(ROOT))
 
 from coteach.config import load_config  # noqa: E402
 from coteach.tasks.flow import losses, model as model_mod, objective as objective_mod, occlusion  # noqa: E402
+from coteach.tasks.flow.conv import onednn_weight_gradient  # noqa: E402
 from coteach.runtime.sampler import StepSource  # noqa: E402
 from coteach.runtime.schedule import plan_step  # noqa: E402
 
@@ -144,13 +149,15 @@ def main(argv=None) -> int:
                 one_step(inputs)
             walls.append(time.perf_counter() - t0)
     split = categorise(prof, args.steps)
-    # unprofiled wall time per step (the profiler adds overhead)
-    plain = []
+    # unprofiled wall time per step (the profiler adds overhead), the two weight gradients in turns
+    plain, onednn = [], []
     for inputs in batches[args.warmup:]:
         plain.append(_time(lambda: one_step(inputs)))
-    step_s = min(plain)
+        with onednn_weight_gradient():
+            onednn.append(_time(lambda: one_step(inputs)))
+    step_s, onednn_s = min(plain), min(onednn)
     counter = FlopCounterMode(display=False)
-    with counter:
+    with counter, onednn_weight_gradient():
         one_step(batches[0])
     flops = counter.get_total_flops()
     rate = gemm_rate()
@@ -166,11 +173,14 @@ def main(argv=None) -> int:
         print(f"{name:<20}{t:9.3f}{t / max(split['total'], 1e-9):8.1%}")
     print(f"{'total (profiled)':<20}{split['total']:9.3f}")
     print(f"step wall (unprofiled, best of {args.steps}): {step_s:.3f} s; {3600 / step_s:.0f} steps per core-hour")
+    print(f"the same step with oneDNN's weight gradient: {onednn_s:.3f} s (coteach's / oneDNN's "
+          f"{step_s / onednn_s:.2f}x)")
     print(f"FLOPs {flops / 1e9:.1f} G at GEMM rate {rate:.1f} GFLOP/s -> floor {floor:.3f} s; "
           f"step / floor = {step_s / floor:.2f}x")
     print(json.dumps({"config": args.config, "set": args.set, "batch": cfg.run.batch_size, "size": [h, w],
                       "parts_s": {k: round(v, 4) for k, v in split.items()}, "step_s": round(step_s, 4),
-                      "steps_per_core_hour": round(3600 / step_s, 1), "gflops": round(flops / 1e9, 2),
+                      "steps_per_core_hour": round(3600 / step_s, 1), "onednn_step_s": round(onednn_s, 4),
+                      "step_vs_onednn": round(step_s / onednn_s, 3), "gflops": round(flops / 1e9, 2),
                       "gemm_gflops": round(rate, 1), "floor_s": round(floor, 4),
                       "step_over_floor": round(step_s / floor, 3)}))
     return 0

@@ -33,6 +33,9 @@ Decisions where docs/design.md/the paper leave a choice:
 
 Memory layout: the network runs channels-last internally (oneDNN convolutions ~1.3x faster on one
 core, the CMM gather and ``grid_sample`` too); the returned flows are plain NCHW-contiguous tensors.
+The convolutions made by :func:`conv` are :class:`coteach.tasks.flow.conv.Conv2d`: ``nn.Conv2d`` whose
+CPU weight gradient is computed as nine matrix products (oneDNN's channels-last one runs at about
+half the GEMM rate; docs/decisions.md).
 
 Initialisation: PyTorch's defaults for every convolution (ARFlow's ``init_weights`` never runs, so
 ARFlow effectively uses them too), except the modulation modules, which start as the identity:
@@ -52,6 +55,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
+from coteach.tasks.flow.conv import Conv2d, channels_last
 from coteach.tasks.flow.ops import (
     area_downsample,
     correlation,
@@ -137,21 +141,11 @@ class ModelConfig:
 
 
 # ----------------------------------------------------------------------------------- building blocks
-def channels_last(x: Tensor) -> Tensor:
-    """``x [B, C, H, W]`` with channels-last strides, also for C = 1 (where ``.contiguous(
-    memory_format=torch.channels_last)`` keeps NCHW strides, which then make ``torch.cat`` fall back
-    to NCHW and the following convolutions to their slower NCHW path)."""
-    if x.stride(1) == 1 and x.is_contiguous(memory_format=torch.channels_last):
-        return x
-    out = torch.empty(x.shape, dtype=x.dtype, device=x.device, memory_format=torch.channels_last)
-    return out.copy_(x)
-
-
 def conv(cin: int, cout: int, kernel: int = 3, stride: int = 1, dilation: int = 1,
          act: bool = True) -> nn.Module:
     """``kernel x kernel`` conv with 'same' padding (for stride 1), optionally + LeakyReLU(0.1)."""
-    layer = nn.Conv2d(cin, cout, kernel, stride=stride, dilation=dilation,
-                      padding=((kernel - 1) * dilation) // 2)
+    layer = Conv2d(cin, cout, kernel, stride=stride, dilation=dilation,
+                   padding=((kernel - 1) * dilation) // 2)
     return nn.Sequential(layer, nn.LeakyReLU(LEAKY_SLOPE, inplace=True)) if act else layer
 
 
