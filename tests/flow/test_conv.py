@@ -1,6 +1,8 @@
 """Tests of coteach.tasks.flow.conv: the 3x3 convolution with a matrix-product weight gradient."""
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 import torch
 import torch.nn as nn
@@ -61,12 +63,17 @@ def test_gradients_match_nn_conv2d(dilation, bias, layout):
         torch.testing.assert_close(ours.bias.grad, ref.bias.grad, rtol=1e-4, atol=1e-4)
 
 
-def test_an_input_without_gradient_gets_none_and_the_weights_still_learn():
+def test_a_layer_whose_input_needs_no_gradient_still_gets_its_weight_and_bias_gradients():
+    """The first layer's case (images need no gradient): the fast path skips the input gradient."""
     ours, ref = pair(MIN_CHANNELS, MIN_CHANNELS)
     x = torch.randn(1, MIN_CHANNELS, 32, 32)
-    ours(x).square().sum().backward()
+    y = ours(x)
+    assert FAST in type(y.grad_fn).__name__
+    y.square().sum().backward()
     ref(x).square().sum().backward()
+    assert x.grad is None
     torch.testing.assert_close(ours.weight.grad, ref.weight.grad, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(ours.bias.grad, ref.bias.grad, rtol=1e-4, atol=1e-4)
 
 
 def test_the_fast_path_is_taken_only_where_it_applies():
@@ -101,9 +108,9 @@ def test_flop_counts_under_onednn_are_the_convolution_s_own():
     ours, ref = pair(MIN_CHANNELS, 48)
     x = torch.randn(2, MIN_CHANNELS, 30, 34, requires_grad=True)
     counts = []
-    for layer, switch in ((ref, None), (ours, onednn_weight_gradient())):
+    for layer, switch in ((ref, contextlib.nullcontext()), (ours, onednn_weight_gradient())):
         counter = FlopCounterMode(display=False)
-        with counter, (switch if switch is not None else torch.enable_grad()):
+        with counter, switch:
             layer(x).sum().backward()
         counts.append(counter.get_total_flops())
     assert counts[0] == counts[1] > 0
