@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
@@ -33,8 +32,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from coteach.data.base import DatasetError  # noqa: E402
-from coteach.tasks.flow.default_model import load_default  # noqa: E402
-from coteach.tasks.flow.tools import FlowTools, network  # noqa: E402
+from coteach.tasks.flow.tools import FlowTools  # noqa: E402
+
+import flow_networks  # noqa: E402  (benchmarks/)
 
 DATASETS = ("synthetic", "middlebury", "sintel-clean", "sintel-final", "kitti2012", "chairs")
 
@@ -63,11 +63,7 @@ def plain_synthetic(data_config, seed: int):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--checkpoint", action="append", default=[],
-                   help="a run folder or manifest, optionally :PEER (repeatable)")
-    p.add_argument("--weights", action="append", default=[],
-                   help="a folder laid out as the default weights are (repeatable)")
-    p.add_argument("--no-default", action="store_true", help="leave out the default weights")
+    flow_networks.add_arguments(p)
     p.add_argument("--factors", type=float, nargs="+", default=[0.5, 0.7, 1.0, 1.2, 1.4])
     p.add_argument("--datasets", nargs="+", default=list(DATASETS), choices=DATASETS)
     p.add_argument("--synthetic-count", type=int, default=16)
@@ -79,14 +75,7 @@ def main(argv=None) -> int:
         p.error("--factors must include 1.0 (the recorded pairs, the reference of the last column)")
     tools = FlowTools()
     default = tools.load(None, None)           # its generator gives the synthetic pairs in any case
-    methods = [] if args.no_default else [("default weights", default)]
-    for spec in args.checkpoint:
-        path, _, peer = spec.rpartition(":")
-        if not (path and peer.isdigit()):
-            path, peer = spec, ""
-        methods.append((spec, tools.load(path, int(peer) if peer else None)))
-    for folder in args.weights:
-        methods.append((folder, network(load_default(folder=Path(folder)))))
+    methods = flow_networks.selected(args, tools, default)
     if not methods:
         p.error("nothing to measure: give --checkpoint or --weights, or leave the default weights in")
     synthetic_config = plain_synthetic(default.data_config, args.synthetic_seed)
@@ -114,11 +103,9 @@ def main(argv=None) -> int:
         for name, row in table.items():
             worst = max(row.values()) / row["1"]
             print(f"| {name} | " + " | ".join(f"{v:.2f}" for v in row.values()) + f" | {worst:.2f} |")
-    line = json.dumps({"factors": args.factors, "aepe": results, "skipped": skipped,
-                       "synthetic_count": args.synthetic_count, "synthetic_seed": args.synthetic_seed})
-    print(line)
-    if args.json:
-        Path(args.json).write_text(line + "\n", encoding="utf-8")
+    flow_networks.print_json_line({"factors": args.factors, "aepe": results, "skipped": skipped,
+                                   "synthetic_count": args.synthetic_count,
+                                   "synthetic_seed": args.synthetic_seed}, args.json)
     return 0
 
 

@@ -32,6 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from coteach.config import load_config  # noqa: E402
+from coteach.data.synthetic import with_motions_scaled  # noqa: E402
 from coteach.runtime.checkpoint import Manifest, read_latest, step_dir  # noqa: E402
 from coteach.tasks import tools_of  # noqa: E402
 from coteach.tasks.default_weights import save_default  # noqa: E402
@@ -201,11 +202,7 @@ def small_motion_data(data_cfg, factor: float):
     """``data_cfg`` with its generator's motions (translations, rotation, scale change) scaled by ``factor``
     and another seed, so that its pairs are not the run's validation pairs at a smaller scale."""
     syn = data_cfg.synthetic
-    lo, hi = syn.scale_range
-    small = dataclasses.replace(syn, max_translation=syn.max_translation * factor,
-                                background_motion=syn.background_motion * factor,
-                                max_rotation_deg=syn.max_rotation_deg * factor,
-                                scale_range=(1 - (1 - lo) * factor, 1 + (hi - 1) * factor), seed=syn.seed + 7919)
+    small = dataclasses.replace(with_motions_scaled(syn, factor), seed=syn.seed + 7919)
     return dataclasses.replace(data_cfg, synthetic=small)
 
 

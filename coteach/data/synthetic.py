@@ -27,14 +27,20 @@ one camera response per pair, applied to both frames alike, so that a network me
 contrast, brightness, tone curve and sharpness of real cameras (the rendered textures alone are sharper
 and of higher contrast than most real frames; docs/decisions.md). The flow and occlusion are unchanged.
 
+Small motions (``small_motion_fraction``, ``small_motion_factor``; none by default): a share of pairs
+rendered with every motion scaled down (:func:`with_motions_scaled`), so that a generator whose motions
+reach KITTI's tens of px still gives the sub-2 px motions that make up most of Sintel's, Middlebury's and
+FlyingChairs' pixels (docs/decisions.md).
+
 Everything is deterministic from ``(cfg.seed, index)`` (``np.random.default_rng([seed, index])``; the
-appearance draws come from their own stream, ``[seed, index, 1]``, so that they change nothing else) and,
-with ``texture: images``, the folder's contents.
+appearance draws come from their own stream, ``[seed, index, 1]``, and the small-motion draw from
+``[seed, index, 2]``, so that they change nothing else) and, with ``texture: images``, the folder's
+contents.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
 from typing import Literal, Optional
@@ -78,6 +84,13 @@ class SyntheticConfig:
     blur_fraction: float = field_with(0.0, bounds=(0.0, 1.0),
                                       help="share of pairs softened by a Gaussian blur (a camera's optics)")
     blur_sigma_max: float = field_with(1.5, bounds=(0.0, 20.0), help="its sigma, uniform in (0, max] px")
+    # a share of pairs with every motion scaled down (see with_motions_scaled)
+    small_motion_fraction: float = field_with(
+        0.0, bounds=(0.0, 1.0), help="share of pairs whose motions (shifts, rotation, scale change) are "
+                                     "scaled by small_motion_factor: the sub-pixel regime of Sintel, "
+                                     "Middlebury, FlyingChairs, which motions to tens of px leave rare")
+    small_motion_factor: float = field_with(0.125, bounds=(0.0, 1.0),
+                                            help="the factor on those pairs' motions")
     seed: int = 0
 
     def validate(self) -> None:
@@ -278,6 +291,28 @@ def make_layers(cfg: SyntheticConfig, rng: np.random.Generator) -> list[Layer]:
     return layers
 
 
+def with_motions_scaled(cfg: SyntheticConfig, factor: float) -> SyntheticConfig:
+    """``cfg`` with its motions scaled by ``factor``: translations, background motion, rotation, scale change.
+
+    Scaling changes no draw's count, so pair ``i`` of the result has the shapes and textures of pair ``i``
+    of ``cfg``; its motions are ``factor`` times as large under ``motion_distribution: uniform`` (up to
+    the rotation's non-linearity), and drawn up to ``factor`` times the bounds under ``log`` (log-uniform
+    from 0.5 px).
+    """
+    lo, hi = cfg.scale_range
+    return replace(cfg, max_translation=cfg.max_translation * factor,
+                   background_motion=cfg.background_motion * factor,
+                   max_rotation_deg=cfg.max_rotation_deg * factor,
+                   scale_range=(1 - (1 - lo) * factor, 1 + (hi - 1) * factor))
+
+
+def is_small_motion_pair(cfg: SyntheticConfig, index: int) -> bool:
+    """Whether pair ``index`` is one of the ``small_motion_fraction`` drawn with scaled-down motions."""
+    if cfg.small_motion_fraction <= 0:
+        return False
+    return bool(np.random.default_rng([cfg.seed, index, 2]).random() < cfg.small_motion_fraction)
+
+
 def outside_frame(x: np.ndarray, y: np.ndarray, h: int, w: int) -> np.ndarray:
     """Whether the points (x, y) fall outside an H x W frame (pixel centres 0..W-1, 0..H-1)."""
     return (x < 0) | (x > w - 1) | (y < 0) | (y > h - 1)
@@ -329,7 +364,8 @@ def make_sample(cfg: SyntheticConfig, index: int) -> SyntheticSample:
     """Render pair ``index`` of the synthetic dataset ``cfg`` (deterministic from seed and index)."""
     h, w = cfg.height, cfg.width
     rng = np.random.default_rng([cfg.seed, index])
-    layers = make_layers(cfg, rng)
+    motion_cfg = with_motions_scaled(cfg, cfg.small_motion_factor) if is_small_motion_pair(cfg, index) else cfg
+    layers = make_layers(motion_cfg, rng)
     if cfg.texture == "images":
         assert cfg.texture_root is not None
         textures = image_textures(rng, len(layers), h, w, cfg.texture_root)   # [L+1, H, W, 3]

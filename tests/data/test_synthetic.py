@@ -146,6 +146,36 @@ def test_appearance_is_one_camera_response_per_pair_and_changes_nothing_else():
     assert 6 <= blurred <= 18                                   # about half of the pairs
 
 
+def test_small_motion_pairs_are_the_same_scenes_with_every_motion_scaled_down():
+    from coteach.data.synthetic import is_small_motion_pair, with_motions_scaled
+
+    base = SyntheticConfig(height=48, width=64, layers=2, max_translation=20.0, background_motion=40.0,
+                           max_rotation_deg=10.0, motion_distribution="log", seed=9)
+    mixed = dataclasses.replace(base, small_motion_fraction=0.5, small_motion_factor=0.125)
+    scaled = with_motions_scaled(base, 0.125)
+    assert (scaled.max_translation, scaled.background_motion, scaled.max_rotation_deg) == (2.5, 5.0, 1.25)
+    assert scaled.scale_range == pytest.approx((1 - 0.1 * 0.125, 1 + 0.1 * 0.125))
+    small = [i for i in range(40) if is_small_motion_pair(mixed, i)]
+    assert 10 <= len(small) <= 30                                  # about half (measured: 21 of 40)
+    assert not any(is_small_motion_pair(base, i) for i in range(40))  # none by default
+    for i in range(12):
+        got, plain, shrunk = make_sample(mixed, i), make_sample(base, i), make_sample(scaled, i)
+        want = shrunk if i in small else plain
+        for key in ("img1", "img2", "flow", "occlusion"):
+            assert np.array_equal(getattr(got, key), getattr(want, key)), (i, key)
+        np.testing.assert_array_equal(plain.img1, shrunk.img1)     # the same scene: only the motion differs
+    # under uniform draws every motion is an eighth (up to the rotation's non-linearity, < 0.2 px here)
+    uniform = dataclasses.replace(base, motion_distribution="uniform")
+    for i in range(6):
+        np.testing.assert_allclose(make_sample(with_motions_scaled(uniform, 0.125), i).flow,
+                                   0.125 * make_sample(uniform, i).flow, atol=0.2)
+    # under log-uniform ones the magnitudes are drawn up to an eighth of the bounds
+    assert max(np.abs(make_sample(scaled, i).flow).max() for i in range(12)) < 0.125 * (40.0 + 20.0)
+    share_below_2px = lambda cfg: np.mean([(np.linalg.norm(make_sample(cfg, i).flow, axis=-1) < 2).mean()
+                                           for i in range(40)])
+    assert share_below_2px(mixed) > share_below_2px(base) + 0.2
+
+
 def _gradient(img: np.ndarray) -> float:
     return float(np.abs(np.diff(img.astype(float), axis=1)).mean())
 

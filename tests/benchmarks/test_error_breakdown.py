@@ -1,0 +1,86 @@
+"""benchmarks/error_breakdown.py: its masks, the enlarged-input predictor and a miniature run's JSON."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import error_breakdown  # noqa: E402
+from coteach.data.base import FlowSample  # noqa: E402
+
+
+def _sample(flow: np.ndarray, valid=None, occlusion=None) -> FlowSample:
+    h, w = flow.shape[:2]
+    img = np.zeros((h, w, 3), np.uint8)
+    return FlowSample("s", img, img, flow.astype(np.float32), valid, occlusion)
+
+
+def test_the_masks_split_the_known_pixels_by_speed_and_by_region():
+    flow = np.zeros((20, 30, 2), np.float32)
+    flow[:, 15:, 0] = 12.0                                      # a vertical motion boundary at x = 15
+    occlusion = np.zeros((20, 30), bool)
+    occlusion[:, 15:17] = True
+    valid = np.ones((20, 30), bool)
+    valid[0] = False
+    m = error_breakdown.masks(_sample(flow, valid, occlusion))
+    speeds = [m[name] for name, _, _ in error_breakdown.speed_bins()]
+    assert np.array_equal(sum(x.astype(int) for x in speeds), valid.astype(int))     # a partition of known
+    assert m["s0-2"][1:, :15].all() and m["s10-40"][1:, 15:].all() and not m["s40+"].any()
+    regions = m["occluded"].astype(int) + m["boundary"] + m["interior"]
+    assert np.array_equal(regions, valid.astype(int))
+    # the jump lies between x 14 and 15; 4 px either side of both (x 15-16 are occluded)
+    assert m["boundary"][5, 10:15].all() and not m["boundary"][5, 9]
+    assert m["boundary"][5, 17:20].all() and not m["boundary"][5, 20]
+    assert not m["occluded"][0].any()                                   # unknown pixels in no mask
+
+
+def test_holes_of_a_sparse_ground_truth_make_no_boundary():
+    flow = np.full((12, 12, 2), 3.0, np.float32)
+    valid = np.ones((12, 12), bool)
+    valid[::3] = False
+    flow[~valid] = 0.0                                                  # unknown pixels hold 0
+    assert error_breakdown.motion_boundaries(flow).any()
+    assert not error_breakdown.motion_boundaries(flow, valid).any()
+
+
+@pytest.mark.parametrize("scale", [1.5, 2.0, 0.5])
+def test_the_enlarged_input_brings_the_flow_back_to_the_pairs_size_and_units(scale):
+    h, w = 24, 40
+
+    def predict(a, b):            # a network that finds (3, -2) px of motion at the original size
+        flow = np.zeros(a.shape[:2] + (2,), np.float32)
+        flow[..., 0], flow[..., 1] = 3.0 * a.shape[1] / w, -2.0 * a.shape[0] / h
+        return flow
+
+    img = np.zeros((h, w, 3), np.uint8)
+    out = error_breakdown.enlarged(predict, scale)(img, img)
+    assert out.shape == (h, w, 2)
+    np.testing.assert_allclose(out[..., 0], 3.0, rtol=1e-5)
+    np.testing.assert_allclose(out[..., 1], -2.0, rtol=1e-5)
+
+
+def test_a_miniature_run_scores_every_column_and_names_what_it_skips(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("COTEACH_DATA", str(tmp_path / "absent"))
+    out = tmp_path / "b.json"
+    assert error_breakdown.main(["--datasets", "middlebury", "--input-scales", "--json", str(out)]) == 0
+    line = json.loads(out.read_text())
+    assert "middlebury" in line["skipped"] and line["aepe"] == {}
+    assert "skipped middlebury" in capsys.readouterr().out
+
+
+def test_breakdown_averages_each_mask_over_the_pairs_that_have_it():
+    flow = np.zeros((10, 10, 2), np.float32)
+    flow[:, 5:, 0] = 20.0
+    samples = [_sample(flow), _sample(np.zeros((10, 10, 2), np.float32))]
+    zero = lambda a, b: np.zeros(a.shape[:2] + (2,), np.float32)       # noqa: E731
+    got = error_breakdown.breakdown(zero, samples)
+    assert got["s10-40"]["aepe"] == pytest.approx(20.0)                # only the first pair has such pixels
+    assert got["s10-40"]["share"] == pytest.approx(0.25)                # (50 % + 0 %) / 2
+    assert got["s0-2"]["aepe"] == pytest.approx(0.0) and got["s40+"]["aepe"] is None
+    assert got["all"]["aepe"] == pytest.approx((10.0 + 0.0) / 2)
