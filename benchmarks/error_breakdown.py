@@ -9,8 +9,9 @@ named), each method's end-point error is averaged over the known pixels, then ov
 
 - the true motion's speed bins (``|flow|`` in px: 0-2, 2-10, 10-40, 40+), with each bin's share of pixels;
 - three regions: ``occluded`` (the dataset's occlusion map, where it has one), ``boundary`` (visible pixels
-  within 4 px of a motion boundary: a jump of more than 0.5 px in the true flow between neighbours) and
-  ``interior`` (the other visible pixels).
+  within 4 px of a motion boundary: a jump of more than 0.5 px in the true flow between two neighbours
+  whose flow is known) and ``interior`` (the other visible pixels). Known pixels are those
+  ``coteach eval`` scores (``coteach.eval.metrics.known_gt``).
 
 A network is also run with each pair enlarged ``--input-scales`` times (bilinear) and its flow brought back
 to the pair's size and units: a network whose error falls so on small-motion sets is limited by how finely
@@ -32,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from coteach.data.base import DatasetError, FlowSample  # noqa: E402
-from coteach.eval.metrics import endpoint_error  # noqa: E402
+from coteach.eval.metrics import endpoint_error, known_gt  # noqa: E402
 from coteach.tasks.flow.tools import FlowTools  # noqa: E402
 
 import flow_networks  # noqa: E402  (benchmarks/)
@@ -51,8 +52,8 @@ def speed_bins() -> list[tuple[str, float, float]]:
             for lo, hi in zip(SPEED_EDGES[:-1], SPEED_EDGES[1:])]
 
 
-def motion_boundaries(flow: np.ndarray, known: np.ndarray | None = None, band: int = BOUNDARY_BAND) -> np.ndarray:
-    """bool ``[H, W]``: pixels within ``band`` px of a jump of more than ``BOUNDARY_JUMP`` in ``flow [H, W, 2]``
+def motion_boundaries(flow: np.ndarray, known: np.ndarray | None = None) -> np.ndarray:
+    """bool ``[H, W]``: pixels within ``BOUNDARY_BAND`` px of a jump of more than ``BOUNDARY_JUMP`` in ``flow [H, W, 2]``
     between two neighbours whose flow is ``known`` (bool ``[H, W]``; all when None), so that the holes of a
     sparse ground truth (KITTI's) make no boundary."""
     known = np.ones(flow.shape[:2], bool) if known is None else known
@@ -63,14 +64,13 @@ def motion_boundaries(flow: np.ndarray, known: np.ndarray | None = None, band: i
     jump[:, 1:] |= dx
     jump[:-1] |= dy
     jump[1:] |= dy
-    if band <= 0:
-        return jump
-    return cv2.dilate(jump.astype(np.uint8), np.ones((2 * band + 1, 2 * band + 1), np.uint8)) > 0
+    side = 2 * BOUNDARY_BAND + 1
+    return cv2.dilate(jump.astype(np.uint8), np.ones((side, side), np.uint8)) > 0
 
 
 def masks(sample: FlowSample) -> dict[str, np.ndarray]:
     """The speed bins' and regions' masks of ``sample``'s known pixels, by name."""
-    known = np.ones(sample.shape, bool) if sample.valid is None else sample.valid
+    known = known_gt(sample.flow, sample.valid)
     speed = np.linalg.norm(sample.flow, axis=-1)
     out = {"all": known}
     for name, lo, hi in speed_bins():
@@ -141,8 +141,8 @@ def main(argv=None) -> int:
             continue
         table = {label: breakdown(predict, samples) for label, predict in methods}
         results[name] = table
-        columns = list(next(iter(table.values())))
-        shares = next(iter(table.values()))
+        shares = next(iter(table.values()))        # the same masks for every method
+        columns = list(shares)
         print(f"\n{name} ({len(samples)} pairs): AEPE by true speed (px) and region; share of pixels below")
         print("| method | " + " | ".join(columns) + " |")
         print("|---" * (len(columns) + 1) + "|")

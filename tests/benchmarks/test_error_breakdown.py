@@ -65,7 +65,27 @@ def test_the_enlarged_input_brings_the_flow_back_to_the_pairs_size_and_units(sca
     np.testing.assert_allclose(out[..., 1], -2.0, rtol=1e-5)
 
 
-def test_a_miniature_run_scores_every_column_and_names_what_it_skips(tmp_path, monkeypatch, capsys):
+def test_a_miniature_run_scores_every_method_in_every_column(tmp_path, monkeypatch):
+    """The default weights, the same on the pair enlarged 1.5x and DIS fast, on one generated pair."""
+    from coteach.data.synthetic import SyntheticConfig, make_sample
+
+    syn = make_sample(SyntheticConfig(height=64, width=96, layers=1, max_translation=6.0, seed=3), 0)
+    pair = FlowSample("gen", syn.img1, syn.img2, syn.flow, None, syn.occlusion)
+    monkeypatch.setattr(error_breakdown.FlowTools, "open_samples", lambda self, spec, cfg, count: [pair])
+    out = tmp_path / "b.json"
+    assert error_breakdown.main(["--datasets", "middlebury", "--input-scales", "1.5", "--json", str(out)]) == 0
+    table = json.loads(out.read_text())["aepe"]["middlebury"]
+    assert list(table) == ["default weights", "default weights, input x1.5", "dis-fast"]
+    want = error_breakdown.masks(pair)
+    for row in table.values():
+        assert set(row) == set(want)
+        for name, mask in want.items():
+            assert row[name]["share"] == pytest.approx(mask.sum() / mask.size)
+            assert (row[name]["aepe"] is None) == (not mask.any())
+        assert 0.0 <= row["all"]["aepe"] < 3 * np.linalg.norm(syn.flow, axis=-1).mean() + 1.0
+
+
+def test_an_absent_dataset_is_skipped_and_named(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("COTEACH_DATA", str(tmp_path / "absent"))
     out = tmp_path / "b.json"
     assert error_breakdown.main(["--datasets", "middlebury", "--input-scales", "--json", str(out)]) == 0

@@ -156,7 +156,7 @@ def test_small_motion_pairs_are_the_same_scenes_with_every_motion_scaled_down():
     assert (scaled.max_translation, scaled.background_motion, scaled.max_rotation_deg) == (2.5, 5.0, 1.25)
     assert scaled.scale_range == pytest.approx((1 - 0.1 * 0.125, 1 + 0.1 * 0.125))
     small = [i for i in range(40) if is_small_motion_pair(mixed, i)]
-    assert 10 <= len(small) <= 30                                  # about half (measured: 21 of 40)
+    assert 10 <= len(small) <= 30                                  # about half (measured: 24 of 40)
     assert not any(is_small_motion_pair(base, i) for i in range(40))  # none by default
     for i in range(12):
         got, plain, shrunk = make_sample(mixed, i), make_sample(base, i), make_sample(scaled, i)
