@@ -1,7 +1,7 @@
 """Where a flow network's error lies: AEPE by the true motion's size and by region, beside a baseline.
 
     .venv/bin/python benchmarks/error_breakdown.py [--checkpoint RUN_OR_MANIFEST[:PEER] ...]
-        [--weights FOLDER ...] [--no-default] [--baseline dis-fast] [--input-scales 1.5]
+        [--weights FOLDER ...] [--no-default] [--baseline dis-fast] [--input-scales 1.5] [--refine-scales 2]
         [--datasets sintel-clean sintel-final chairs middlebury kitti2012] [--json OUT]
 
 For every GT pair of the datasets (``benchmarks/accuracy.py``'s; the ones absent here are skipped and
@@ -10,12 +10,18 @@ named), each method's end-point error is averaged over the known pixels, then ov
 - the true motion's speed bins (``|flow|`` in px: 0-2, 2-10, 10-40, 40+), with each bin's share of pixels;
 - three regions: ``occluded`` (the dataset's occlusion map, where it has one), ``boundary`` (visible pixels
   within 4 px of a motion boundary: a jump of more than 0.5 px in the true flow between two neighbours
-  whose flow is known) and ``interior`` (the other visible pixels). Known pixels are those
-  ``coteach eval`` scores (``coteach.eval.metrics.known_gt``).
+  whose flow is known) and ``interior`` (the other visible pixels);
+- ``dark``: the known pixels whose grey level in frame 1 is below 30 of 255 (shadows and unlit objects,
+  where texture is faint), across the regions.
+
+Known pixels are those ``coteach eval`` scores (``coteach.eval.metrics.known_gt``).
 
 A network is also run with each pair enlarged ``--input-scales`` times (bilinear) and its flow brought back
 to the pair's size and units: a network whose error falls so on small-motion sets is limited by how finely
-it resolves motion at its 1/4-resolution output, not by what it matches. The training data's share of
+it resolves motion at its 1/4-resolution output, not by what it matches. With ``--refine-scales`` it is
+also run twice: on the pair, then on frame 1 and frame 2 warped back by that flow, enlarged, and the
+remainder found there is added (a test-time refinement that keeps the large motions of the first pass,
+which the enlarged pair alone takes past the coarse levels' reach). The training data's share of
 pixels per speed bin is ``benchmarks/motion_stats.py``'s. Prints one table per dataset and, last, one JSON
 line (also written to ``--json``).
 """
@@ -42,6 +48,7 @@ DATASETS = ("sintel-clean", "sintel-final", "chairs", "middlebury", "kitti2012")
 SPEED_EDGES = (0.0, 2.0, 10.0, 40.0, float("inf"))
 BOUNDARY_JUMP = 0.5     # px: a motion boundary between neighbours whose true flows differ by more
 BOUNDARY_BAND = 4       # px either side of it
+DARK_GREY = 30          # of 255: frame 1's grey level below which a known pixel is also counted as dark
 
 Predict = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -80,6 +87,9 @@ def masks(sample: FlowSample) -> dict[str, np.ndarray]:
     out["occluded"] = known & occluded
     out["boundary"] = known & ~occluded & boundary
     out["interior"] = known & ~occluded & ~boundary
+    img = sample.img1.astype(np.float32)
+    grey = img @ np.array([0.299, 0.587, 0.114], np.float32) if img.ndim == 3 and img.shape[-1] == 3 else img
+    out["dark"] = known & (grey.reshape(known.shape) < DARK_GREY)
     return out
 
 
@@ -91,6 +101,24 @@ def enlarged(predict: Predict, scale: float) -> Predict:
         a, b = (cv2.resize(x, size, interpolation=cv2.INTER_LINEAR) for x in (img1, img2))
         flow = cv2.resize(predict(a, b), (w, h), interpolation=cv2.INTER_LINEAR)
         return flow * np.array([w / size[0], h / size[1]], np.float32)
+    return run
+
+
+def warp_back(img: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """``img [H, W, C]`` sampled at ``x + flow(x)`` (bilinear, edges replicated): frame 2 brought to frame 1."""
+    h, w = flow.shape[:2]
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    return cv2.remap(img, gx + flow[..., 0], gy + flow[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def refined(predict: Predict, scale: float) -> Predict:
+    """``predict`` on the pair, then on (frame 1, frame 2 warped back by that flow) enlarged ``scale``
+    times; the two flows added (to first order, the motion is the first flow plus the remainder)."""
+    second = enlarged(predict, scale)
+
+    def run(img1: np.ndarray, img2: np.ndarray) -> np.ndarray:
+        first = predict(img1, img2)
+        return first + second(img1, warp_back(img2, first))
     return run
 
 
@@ -119,17 +147,21 @@ def main(argv=None) -> int:
                    help="an OpenCV method beside them (default: dis-fast)")
     p.add_argument("--input-scales", type=float, nargs="*", default=[1.5],
                    help="also run each network on the pairs enlarged by these factors (none: leave out)")
+    p.add_argument("--refine-scales", type=float, nargs="*", default=[],
+                   help="also run each network twice: on the pair, then on it warped by that flow and "
+                        "enlarged by these factors, adding the remainder")
     p.add_argument("--datasets", nargs="+", default=list(DATASETS), choices=DATASETS)
     p.add_argument("--json", help="also write the JSON line to this file")
     args = p.parse_args(argv)
-    if any(s <= 0 for s in args.input_scales):
-        p.error("--input-scales: every factor must be positive")
+    if any(s <= 0 for s in args.input_scales + args.refine_scales):
+        p.error("--input-scales, --refine-scales: every factor must be positive")
     tools = FlowTools()
     nets = flow_networks.selected(args, tools)
     methods: list[tuple[str, Predict]] = []
     for label, net in nets:
         methods.append((label, net.predict))
         methods += [(f"{label}, input x{s:g}", enlarged(net.predict, s)) for s in args.input_scales if s != 1]
+        methods += [(f"{label}, refined at x{s:g}", refined(net.predict, s)) for s in args.refine_scales]
     methods.append((args.baseline, tools.baseline(args.baseline)))
     results, skipped = {}, {}
     for name in args.datasets:
@@ -151,7 +183,8 @@ def main(argv=None) -> int:
                                                for c in columns) + " |")
         print("| share of pixels | " + " | ".join(f"{shares[c]['share']:.1%}" for c in columns) + " |")
     flow_networks.print_json_line({"aepe": results, "skipped": skipped, "baseline": args.baseline,
-                                   "input_scales": args.input_scales}, args.json)
+                                   "input_scales": args.input_scales, "refine_scales": args.refine_scales},
+                                  args.json)
     return 0
 
 

@@ -32,10 +32,15 @@ rendered with every motion scaled down (:func:`with_motions_scaled`), so that a 
 reach KITTI's tens of px still gives the sub-2 px motions that make up most of Sintel's, Middlebury's and
 FlyingChairs' pixels (docs/decisions.md).
 
+Dark layers (``dark_layer_fraction``, ``dark_gain_range``; none by default): a share of layers, the
+background included, has its texture multiplied by a low gain before rendering, so that its texture is
+faint and, once rounded to uint8, a few grey levels deep: shadows and unlit objects, where a network
+trained on well-lit layers alone matches poorly (docs/decisions.md, "Dark layers").
+
 Everything is deterministic from ``(cfg.seed, index)`` (``np.random.default_rng([seed, index])``; the
-appearance draws come from their own stream, ``[seed, index, 1]``, and the small-motion draw from
-``[seed, index, 2]``, so that they change nothing else) and, with ``texture: images``, the folder's
-contents.
+appearance draws come from their own stream, ``[seed, index, 1]``, the small-motion draw from
+``[seed, index, 2]`` and the dark layers' from ``[seed, index, 3]``, so that they change nothing else)
+and, with ``texture: images``, the folder's contents.
 """
 from __future__ import annotations
 
@@ -91,10 +96,17 @@ class SyntheticConfig:
                                      "Middlebury, FlyingChairs, which motions to tens of px leave rare")
     small_motion_factor: float = field_with(0.125, bounds=(0.0, 1.0),
                                             help="the factor on those pairs' motions")
+    # a share of layers in shadow (see darken_layers)
+    dark_layer_fraction: float = field_with(
+        0.0, bounds=(0.0, 1.0), help="share of layers (the background one included) whose texture is "
+                                     "multiplied by a gain from dark_gain_range: dark, faint texture, as "
+                                     "in shadows and unlit objects, which the camera response alone leaves rare")
+    dark_gain_range: tuple[float, float] = field_with((0.08, 0.4), bounds=(0.001, 1.0),
+                                                      help="that gain, log-uniform in [low, high]")
     seed: int = 0
 
     def validate(self) -> None:
-        for name in ("scale_range", "contrast_range", "gain_range", "gamma_range"):
+        for name in ("scale_range", "contrast_range", "gain_range", "gamma_range", "dark_gain_range"):
             lo_hi = getattr(self, name)
             if len(lo_hi) != 2 or lo_hi[0] > lo_hi[1]:
                 raise ConfigError(f"{name}: expected [low, high] with low <= high, got {list(lo_hi)}")
@@ -360,6 +372,21 @@ def apply_appearance(cfg: SyntheticConfig, index: int, img1: np.ndarray,
     return out[0], out[1]
 
 
+def dark_layer_gains(cfg: SyntheticConfig, index: int, layers: int) -> np.ndarray:
+    """Pair ``index``'s gain on each of its ``layers`` textures ``[layers]`` (background first): 1, or for a
+    ``dark_layer_fraction`` of them a log-uniform draw from ``dark_gain_range``; from ``[seed, index, 3]``."""
+    gains = np.ones(layers, np.float32)
+    if cfg.dark_layer_fraction <= 0:
+        return gains
+    rng = np.random.default_rng([cfg.seed, index, 3])
+    for k in range(layers):
+        chosen = rng.random() < cfg.dark_layer_fraction
+        gain = _log_uniform(rng, cfg.dark_gain_range)
+        if chosen:
+            gains[k] = gain
+    return gains
+
+
 def make_sample(cfg: SyntheticConfig, index: int) -> SyntheticSample:
     """Render pair ``index`` of the synthetic dataset ``cfg`` (deterministic from seed and index)."""
     h, w = cfg.height, cfg.width
@@ -371,6 +398,8 @@ def make_sample(cfg: SyntheticConfig, index: int) -> SyntheticSample:
         textures = image_textures(rng, len(layers), h, w, cfg.texture_root)   # [L+1, H, W, 3]
     else:
         textures = noise_textures(rng, len(layers), h, w)
+    if cfg.dark_layer_fraction > 0:
+        textures = textures * dark_layer_gains(cfg, index, len(layers))[:, None, None, None]
     gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
 
     # frame 1: the textures in place; top1 = index of the topmost layer at each pixel

@@ -107,7 +107,7 @@ class LocalRuntime:
         self.peers: list[TaskPeer] = [make(r) for r in range(rt.peers)]
         if run.init_from:
             for rank, peer in enumerate(self.peers):
-                warm_start(peer, run.init_from, rank)
+                warm_start(peer, run.init_from, rank, run.init_new_parameters)
         self.source = StepSource(task, run.seed, run.batch_size, run.schedule.epoch_size)
         self._stop_requested = False
         self.nonfinite: set[int] = set()  # ranks whose last losses were not finite

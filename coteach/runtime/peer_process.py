@@ -234,7 +234,7 @@ class PeerProcess:
         device = peer_device(rt.device, self._device_index(self.rank))
         self.peer = self.task.make_peer(self.rank, peer_seed(self.run.seed, self.rank), device)
         if self.run.init_from:
-            warm_start(self.peer, self.run.init_from, self.rank)
+            warm_start(self.peer, self.run.init_from, self.rank, self.run.init_new_parameters)
         print(f"coteach peer {self.rank}: pid {os.getpid()} core {core} device {device}", file=sys.stderr, flush=True)
         return msg
 

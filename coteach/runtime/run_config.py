@@ -77,6 +77,9 @@ class RunConfig:
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     init_from: Optional[str] = field_with(None, help="a run folder whose networks this run starts from "
                                                       "(weights only; see coteach/runtime/warm_start.py)")
+    init_new_parameters: bool = field_with(
+        False, help="with init_from: parameters this run's networks have and init_from's lack (a module this "
+                    "stage adds) keep their fresh initialisation instead of being an error")
 
 
 def peer_seed(seed: int, rank: int) -> int:

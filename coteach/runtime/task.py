@@ -84,8 +84,12 @@ class TaskPeer(Protocol):
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         ...
 
-    def load_weights(self, state: Mapping[str, Any]) -> None:
-        """The network part of a :meth:`state_dict` only (a warm start: the optimiser starts afresh)."""
+    def load_weights(self, state: Mapping[str, Any], new_parameters: bool = False) -> list[str]:
+        """The network part of a :meth:`state_dict` only (a warm start: the optimiser starts afresh).
+
+        ``new_parameters``: what this network has and ``state`` lacks keeps its fresh initialisation;
+        returns those names (init_new_parameters, coteach/runtime/warm_start.py).
+        """
 
 
 class Task(Protocol):

@@ -5,10 +5,14 @@ starts from network ``i mod n`` of that checkpoint's ``n`` networks, weights onl
 the schedule start afresh (ARFlow's and the paper's fine-tuning). Each file is checked against the
 manifest's sha256 before it is loaded (``weights_only``), as on resume. Across hosts the path must exist
 on every worker's host.
+
+With ``init_new_parameters`` a stage may add modules (the flow task's finer output level, say): the
+parameters ``init_from`` lacks keep this run's fresh initialisation, and the peer names them on stderr.
 """
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -34,14 +38,21 @@ def warm_start_state(init_from: str | os.PathLike, rank: int) -> dict[str, Any]:
     return manifest.load_peer(run_dir, ranks[rank % len(ranks)])
 
 
-def warm_start(peer: TaskPeer, init_from: str | os.PathLike, rank: int) -> None:
-    """Load the weights (not the optimiser state) of ``init_from``'s network for ``rank`` into ``peer``."""
+def warm_start(peer: TaskPeer, init_from: str | os.PathLike, rank: int, new_parameters: bool = False) -> None:
+    """Load the weights (not the optimiser state) of ``init_from``'s network for ``rank`` into ``peer``;
+    ``new_parameters``: those ``init_from`` lacks keep their fresh initialisation."""
     load = getattr(peer, "load_weights", None)
     if load is None:
         raise CheckpointError(f"init_from: this task's networks cannot start from a checkpoint "
                               f"({type(peer).__name__} has no load_weights)")
     try:
-        load(warm_start_state(init_from, rank))
+        if new_parameters:
+            fresh = load(warm_start_state(init_from, rank), new_parameters=True) or []
+            if fresh:
+                print(f"coteach peer {rank}: {len(fresh)} parameters are new in this run and start fresh "
+                      f"({', '.join(fresh[:6])}{', ...' if len(fresh) > 6 else ''})", file=sys.stderr, flush=True)
+        else:
+            load(warm_start_state(init_from, rank))
     except (KeyError, RuntimeError) as exc:
         raise CheckpointError(f"init_from {init_from}: its networks do not fit this run's "
                               f"({str(exc).strip().splitlines()[0][:200]})") from None

@@ -4,7 +4,8 @@
 - wire casts: :func:`to_wire` (a map tensor -> the float16 array sent), :func:`from_wire` (a received
   array -> float32 tensor), :func:`images_to_tensor` (uint8 ``[B,H,W,3]`` -> float ``[B,3,H,W]``);
 - :class:`OptimConfig`, :func:`scaled_groups`, :func:`make_adam`: Adam with per-group learning-rate
-  factors (``lr_scale``; the schedule's lr times the factor every step);
+  factors (``lr_scale``; the schedule's lr times the factor every step); :func:`freeze_all_but` and
+  :func:`make_optimizer`: a stage that trains some parameters only (``optim.train_only``);
 - :class:`TorchPeer`: the state held between ``teach`` and ``learn``, the optimiser step, and the
   state dicts (``{weights_key: weights, "optimizer": ...}``) of a :class:`~coteach.runtime.task.TaskPeer`;
 - :func:`teaching_stats`: the share of occluded and of filtered pixels, the disagreement with the teacher.
@@ -20,7 +21,7 @@ import numpy as np
 import torch
 
 from coteach.runtime.checkpoint import CheckpointError
-from coteach.runtime.config import field_with
+from coteach.runtime.config import ConfigError, field_with
 from coteach.runtime.schedule import StepPlan
 
 
@@ -70,6 +71,41 @@ class OptimConfig:
     modulation_lr_scale: float = field_with(
         0.1, bounds=(0.0, None),
         help="learning-rate factor of the FMM and CMM parameters (DCN's lr_mult 0.1 for offset branches)")
+    train_only: tuple[str, ...] = field_with(
+        (), help="names of the modules this stage trains (parameter-name prefixes, e.g. reduce.1); every "
+                 "other parameter is frozen. Empty: all are trained")
+
+
+def freeze_all_but(model: torch.nn.Module, prefixes: Sequence[str]) -> list[str]:
+    """Freeze (``requires_grad = False``) every parameter of ``model`` not under one of ``prefixes``.
+
+    A prefix names a module or a parameter: ``reduce.1`` covers ``reduce.1.weight`` and ``reduce.1.bias``,
+    not ``reduce.10.weight``. Empty ``prefixes``: nothing is frozen. Returns the names left trainable; a
+    ConfigError if a prefix names no parameter. Frozen parameters stay in the optimiser's groups (their
+    gradient is None, so Adam leaves them as they are) and in the state dict.
+    """
+    if not prefixes:
+        return [name for name, _ in model.named_parameters()]
+    names = [name for name, _ in model.named_parameters()]
+    for prefix in prefixes:
+        if not any(n == prefix or n.startswith(prefix + ".") for n in names):
+            tops = sorted({n.rsplit(".", 1)[0] for n in names})
+            raise ConfigError(f"optim.train_only: {prefix!r} names no parameter of this network (its modules: "
+                              f"{', '.join(tops[:12])}{', ...' if len(tops) > 12 else ''})")
+    trained = []
+    for name, param in model.named_parameters():
+        keep = any(name == p or name.startswith(p + ".") for p in prefixes)
+        param.requires_grad_(keep)
+        if keep:
+            trained.append(name)
+    return trained
+
+
+def make_optimizer(model: torch.nn.Module, modulation_prefixes: Sequence[str], cfg: OptimConfig) -> torch.optim.Adam:
+    """Adam over ``model``: the parameters under ``modulation_prefixes`` at ``cfg.modulation_lr_scale`` x
+    the lr, the others at 1x, and only those under ``cfg.train_only`` trained (:func:`freeze_all_but`)."""
+    freeze_all_but(model, cfg.train_only)
+    return make_adam(scaled_groups(model, modulation_prefixes, cfg.modulation_lr_scale), cfg)
 
 
 def scaled_groups(model: torch.nn.Module, prefixes: Sequence[str], scale: float) -> list[dict[str, Any]]:
@@ -162,6 +198,21 @@ class TorchPeer:
             raise CheckpointError(f"the optimiser state does not fit this version's parameter groups ({exc}); "
                                   f"start a new run from these networks with --set init_from=RUN") from None
 
-    def load_weights(self, state: Mapping[str, Any]) -> None:
-        """Weights only (a warm start: the optimiser starts afresh)."""
-        self.set_weights(state[self.weights_key])
+    def load_weights(self, state: Mapping[str, Any], new_parameters: bool = False) -> list[str]:
+        """Weights only (a warm start: the optimiser starts afresh).
+
+        ``new_parameters``: entries of this network's state dict that ``state`` lacks (a module this stage
+        adds) keep their fresh initialisation; an entry ``state`` has and this network lacks, or one of
+        another shape, is still an error. Returns the names that were kept fresh.
+        """
+        weights = state[self.weights_key]
+        own = self.weights()
+        if not new_parameters or not isinstance(weights, Mapping) or not isinstance(own, Mapping):
+            self.set_weights(weights)
+            return []
+        unexpected = [k for k in weights if k not in own]
+        if unexpected:
+            raise KeyError(f"unexpected key(s) in state_dict: {', '.join(unexpected[:4])}")
+        fresh = [k for k in own if k not in weights]
+        self.set_weights({**own, **weights})
+        return fresh

@@ -38,6 +38,19 @@ def test_the_masks_split_the_known_pixels_by_speed_and_by_region():
     assert m["boundary"][5, 10:15].all() and not m["boundary"][5, 9]
     assert m["boundary"][5, 17:20].all() and not m["boundary"][5, 20]
     assert not m["occluded"][0].any()                                   # unknown pixels in no mask
+    assert np.array_equal(m["dark"], valid)                             # a black frame: every known pixel
+
+
+def test_dark_pixels_are_the_known_ones_below_the_grey_level():
+    img = np.full((4, 6, 3), 200, np.uint8)
+    img[:, :3] = 20                                             # the left half dark
+    valid = np.ones((4, 6), bool)
+    valid[0, 0] = False
+    sample = FlowSample("s", img, img, np.zeros((4, 6, 2), np.float32), valid, None)
+    dark = error_breakdown.masks(sample)["dark"]
+    expected = valid.copy()
+    expected[:, 3:] = False
+    assert np.array_equal(dark, expected)
 
 
 def test_holes_of_a_sparse_ground_truth_make_no_boundary():
@@ -65,17 +78,41 @@ def test_the_enlarged_input_brings_the_flow_back_to_the_pairs_size_and_units(sca
     np.testing.assert_allclose(out[..., 1], -2.0, rtol=1e-5)
 
 
+def test_the_refinement_adds_the_remainder_found_on_the_warped_pair():
+    """A pair moving by (5, 2) px; a first pass that finds (4, 1) leaves (1, 1), which the second finds."""
+    h, w = 32, 48
+    rng = np.random.default_rng(0)
+    img1 = (rng.random((h, w, 3)) * 255).astype(np.uint8)
+    calls = []
+
+    def predict(a, b):            # first call: (4, 1) px; second (on the warped, enlarged pair): (1, 1) px
+        calls.append(a.shape)
+        flow = np.zeros(a.shape[:2] + (2,), np.float32)
+        flow[..., 0], flow[..., 1] = (4.0, 1.0) if len(calls) == 1 else (2.0, 2.0)   # x2 pixels: (1, 1)
+        return flow
+
+    out = error_breakdown.refined(predict, 2.0)(img1, img1)
+    assert calls == [(h, w, 3), (2 * h, 2 * w, 3)]
+    np.testing.assert_allclose(out[..., 0], 5.0, rtol=1e-5)
+    np.testing.assert_allclose(out[..., 1], 2.0, rtol=1e-5)
+    flow = np.zeros((h, w, 2), np.float32)         # warping back by (-2, -1) px: pixel (y, x) shows (y-1, x-2)
+    flow[..., 0], flow[..., 1] = -2.0, -1.0
+    np.testing.assert_array_equal(error_breakdown.warp_back(img1, flow)[1:, 2:], img1[:-1, :-2])
+
+
 def test_a_miniature_run_scores_every_method_in_every_column(tmp_path, monkeypatch):
-    """The default weights, the same on the pair enlarged 1.5x and DIS fast, on one generated pair."""
+    """The default weights, on the pair enlarged 1.5x, refined at 2x, and DIS fast, on one generated pair."""
     from coteach.data.synthetic import SyntheticConfig, make_sample
 
     syn = make_sample(SyntheticConfig(height=64, width=96, layers=1, max_translation=6.0, seed=3), 0)
     pair = FlowSample("gen", syn.img1, syn.img2, syn.flow, None, syn.occlusion)
     monkeypatch.setattr(error_breakdown.FlowTools, "open_samples", lambda self, spec, cfg, count: [pair])
     out = tmp_path / "b.json"
-    assert error_breakdown.main(["--datasets", "middlebury", "--input-scales", "1.5", "--json", str(out)]) == 0
+    assert error_breakdown.main(["--datasets", "middlebury", "--input-scales", "1.5", "--refine-scales", "2",
+                                 "--json", str(out)]) == 0
     table = json.loads(out.read_text())["aepe"]["middlebury"]
-    assert list(table) == ["default weights", "default weights, input x1.5", "dis-fast"]
+    assert list(table) == ["default weights", "default weights, input x1.5", "default weights, refined at x2",
+                           "dis-fast"]
     want = error_breakdown.masks(pair)
     for row in table.values():
         assert set(row) == set(want)

@@ -176,6 +176,28 @@ def test_small_motion_pairs_are_the_same_scenes_with_every_motion_scaled_down():
     assert share_below_2px(mixed) > share_below_2px(base) + 0.2
 
 
+def test_dark_layers_are_the_same_scenes_with_some_layers_in_shadow():
+    from coteach.data.synthetic import dark_layer_gains
+
+    base = SyntheticConfig(height=48, width=64, layers=3, seed=4)
+    dark = dataclasses.replace(base, dark_layer_fraction=0.3, dark_gain_range=(0.1, 0.3))
+    gains = np.stack([dark_layer_gains(dark, i, 4) for i in range(40)])          # [pairs, layers]
+    chosen = gains < 1
+    assert 0.15 < chosen.mean() < 0.45                                     # about 0.3 of the layers
+    assert np.all((gains[chosen] >= 0.1) & (gains[chosen] <= 0.3))
+    assert np.all(dark_layer_gains(base, 0, 4) == 1)                       # none by default
+    for i in range(12):
+        got, plain = make_sample(dark, i), make_sample(base, i)
+        for key in ("flow", "occlusion", "flow_backward", "occlusion_backward"):   # only the textures change
+            assert np.array_equal(getattr(got, key), getattr(plain, key)), (i, key)
+        if not chosen[i].any():
+            assert np.array_equal(got.img1, plain.img1) and np.array_equal(got.img2, plain.img2)
+        elif chosen[i, 0]:                                                 # a dark background: darker and fainter
+            assert got.img1.mean() < plain.img1.mean()
+            assert _gradient(got.img1) < _gradient(plain.img1)
+    assert chosen[:12, 0].any() and not chosen[:12].any(axis=1).all()      # both cases were exercised
+
+
 def _gradient(img: np.ndarray) -> float:
     return float(np.abs(np.diff(img.astype(float), axis=1)).mean())
 

@@ -25,13 +25,14 @@ from coteach.tasks.flow.objective import LossConfig, Objective, resize_flow, res
 from coteach.runtime.device import HostToDevice
 from coteach.runtime.schedule import StepPlan
 from coteach.runtime.task import Arrays
-from coteach.tasks.torch_peer import (OptimConfig, TorchPeer, from_wire, images_to_tensor, make_adam, scaled_groups,
-                                      teaching_stats, threshold, to_wire)
+from coteach.tasks.torch_peer import (OptimConfig, TorchPeer, from_wire, images_to_tensor, make_optimizer,
+                                      scaled_groups, teaching_stats, threshold, to_wire)
 
 __all__ = ["FlowPeer", "OptimConfig", "flow_to_tensor", "from_wire", "images_to_tensor", "parameter_groups",
            "theta_at_size", "threshold", "to_wire"]
 
 MAP_DTYPE = np.float16
+MODULATION_PREFIXES = ("fmm.", "cmm.")
 
 
 def parameter_groups(model: AMFlow, modulation_lr_scale: float) -> list[dict[str, Any]]:
@@ -42,7 +43,7 @@ def parameter_groups(model: AMFlow, modulation_lr_scale: float) -> list[dict[str
     within a few steps and scramble the cost volume before the flow has been learnt (measured: a 2-level
     AMFlow stayed on the zero-flow plateau for 250 steps with FMM and CMM at 1x, see docs/decisions.md).
     """
-    return scaled_groups(model, ("fmm.", "cmm."), modulation_lr_scale)
+    return scaled_groups(model, MODULATION_PREFIXES, modulation_lr_scale)
 
 
 def flow_to_tensor(flow: np.ndarray, device: torch.device, copy: HostToDevice | None = None,
@@ -86,7 +87,7 @@ class FlowPeer(TorchPeer):
         self.loss_cfg = loss_cfg
         self.aug_cfg = aug_cfg
         self.optim_cfg = optim_cfg
-        self.optimizer = make_adam(parameter_groups(self.model, optim_cfg.modulation_lr_scale), optim_cfg)
+        self.optimizer = make_optimizer(self.model, MODULATION_PREFIXES, optim_cfg)
 
     # -- phase 1 -----------------------------------------------------------------------------
     def teach(self, batch: Arrays, theta: Arrays, plan: StepPlan) -> Arrays:

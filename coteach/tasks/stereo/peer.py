@@ -32,7 +32,7 @@ from coteach.tasks.flow.losses import self_supervision_loss
 from coteach.tasks.stereo import augment
 from coteach.tasks.stereo.losses import StereoLossConfig, StereoObjective, resize_disparity
 from coteach.tasks.stereo.model import AMStereo, StereoModelConfig
-from coteach.tasks.torch_peer import (OptimConfig, TorchPeer, from_wire, images_to_tensor, make_adam, scaled_groups,
+from coteach.tasks.torch_peer import (OptimConfig, TorchPeer, from_wire, images_to_tensor, make_optimizer,
                                       teaching_stats, threshold, to_wire)
 
 MAPS = ("occ_left", "occ_right")
@@ -50,8 +50,7 @@ class StereoPeer(TorchPeer):
         self.objective = StereoObjective(loss_cfg)
         self.loss_cfg = loss_cfg
         self.optim_cfg = optim_cfg
-        self.optimizer = make_adam(scaled_groups(self.model, ("fmm.", "cmm."), optim_cfg.modulation_lr_scale),
-                                   optim_cfg)
+        self.optimizer = make_optimizer(self.model, ("fmm.", "cmm."), optim_cfg)
 
     def teach(self, batch: Arrays, theta: Arrays, plan: StepPlan) -> Arrays:
         self.model.train()
