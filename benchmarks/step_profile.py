@@ -16,9 +16,10 @@ The floor is the step's FLOPs (``torch.utils.flop_counter``: convolutions and ma
 forward and backward, counted with oneDNN's convolution backward so that they are the network's own)
 at the one-core GEMM rate measured here (a 2048x2048 float32 matmul).
 
-The unprofiled step is timed in turns with the convolutions' weight gradient as coteach computes it
-(:mod:`coteach.tasks.flow.conv`, nine matrix products) and as oneDNN does (plain ``nn.Conv2d``), best
-of ``--steps`` each, and their ratio printed. Prints a table and, last, one JSON line.
+The unprofiled step is timed in turns with the convolutions' weight gradient as nine matrix products
+(:mod:`coteach.tasks.flow.conv`) and as oneDNN computes it (plain ``nn.Conv2d``), best of ``--steps``
+each, and their ratio printed; the step, the floor's ratio and the steps per core-hour are the path a
+run on this CPU takes (``conv.MATMUL_BY_DEFAULT``). Prints a table and, last, one JSON line.
 """
 from __future__ import annotations
 
@@ -39,7 +40,7 @@ sys.path.insert(0, str(ROOT))
 
 from coteach.config import load_config  # noqa: E402
 from coteach.tasks.flow import losses, model as model_mod, objective as objective_mod, occlusion  # noqa: E402
-from coteach.tasks.flow.conv import onednn_weight_gradient  # noqa: E402
+from coteach.tasks.flow.conv import MATMUL_BY_DEFAULT, matmul_weight_gradient, onednn_weight_gradient  # noqa: E402
 from coteach.runtime.sampler import StepSource  # noqa: E402
 from coteach.runtime.schedule import plan_step  # noqa: E402
 
@@ -150,12 +151,14 @@ def main(argv=None) -> int:
             walls.append(time.perf_counter() - t0)
     split = categorise(prof, args.steps)
     # unprofiled wall time per step (the profiler adds overhead), the two weight gradients in turns
-    plain, onednn = [], []
+    matmul, onednn = [], []
     for inputs in batches[args.warmup:]:
-        plain.append(_time(lambda: one_step(inputs)))
+        with matmul_weight_gradient():
+            matmul.append(_time(lambda: one_step(inputs)))
         with onednn_weight_gradient():
             onednn.append(_time(lambda: one_step(inputs)))
-    step_s, onednn_s = min(plain), min(onednn)
+    matmul_s, onednn_s = min(matmul), min(onednn)
+    step_s = matmul_s if MATMUL_BY_DEFAULT else onednn_s  # the path a run on this CPU takes
     counter = FlopCounterMode(display=False)
     with counter, onednn_weight_gradient():
         one_step(batches[0])
@@ -173,14 +176,16 @@ def main(argv=None) -> int:
         print(f"{name:<20}{t:9.3f}{t / max(split['total'], 1e-9):8.1%}")
     print(f"{'total (profiled)':<20}{split['total']:9.3f}")
     print(f"step wall (unprofiled, best of {args.steps}): {step_s:.3f} s; {3600 / step_s:.0f} steps per core-hour")
-    print(f"the same step with oneDNN's weight gradient: {onednn_s:.3f} s (coteach's / oneDNN's "
-          f"{step_s / onednn_s:.2f}x)")
+    print(f"weight gradient as nine matrix products: {matmul_s:.3f} s, oneDNN's: {onednn_s:.3f} s (ratio "
+          f"{matmul_s / onednn_s:.2f}x; a run on this CPU ({torch.backends.cpu.get_cpu_capability()}) takes "
+          f"{'the matrix products' if MATMUL_BY_DEFAULT else 'oneDNN'})")
     print(f"FLOPs {flops / 1e9:.1f} G at GEMM rate {rate:.1f} GFLOP/s -> floor {floor:.3f} s; "
           f"step / floor = {step_s / floor:.2f}x")
     print(json.dumps({"config": args.config, "set": args.set, "batch": cfg.run.batch_size, "size": [h, w],
                       "parts_s": {k: round(v, 4) for k, v in split.items()}, "step_s": round(step_s, 4),
                       "steps_per_core_hour": round(3600 / step_s, 1), "onednn_step_s": round(onednn_s, 4),
-                      "step_vs_onednn": round(step_s / onednn_s, 3), "gflops": round(flops / 1e9, 2),
+                      "matmul_step_s": round(matmul_s, 4), "matmul_vs_onednn": round(matmul_s / onednn_s, 3),
+                      "cpu_capability": torch.backends.cpu.get_cpu_capability(), "gflops": round(flops / 1e9, 2),
                       "gemm_gflops": round(rate, 1), "floor_s": round(floor, 4),
                       "step_over_floor": round(step_s / floor, 3)}))
     return 0

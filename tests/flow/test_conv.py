@@ -8,10 +8,31 @@ import torch
 import torch.nn as nn
 from torch.utils.flop_counter import FlopCounterMode
 
-from coteach.tasks.flow.conv import MIN_CHANNELS, MIN_PIXELS, Conv2d, onednn_weight_gradient, weight_gradient
+from coteach.tasks.flow import conv
+from coteach.tasks.flow.conv import (MIN_CHANNELS, MIN_PIXELS, Conv2d, matmul_weight_gradient,
+                                      onednn_weight_gradient, weight_gradient)
 from coteach.tasks.flow.model import AMFlow, ModelConfig
 
 FAST = "ConvolutionMatmulWeightGrad"
+
+
+@pytest.fixture(autouse=True)
+def _matmul_path_on():
+    """Every test here exercises the fast path, whatever CPU runs it (off by default on AVX-512)."""
+    with matmul_weight_gradient():
+        yield
+
+
+def test_the_default_path_follows_the_cpu_and_the_switches_nest():
+    assert conv.MATMUL_BY_DEFAULT == (torch.backends.cpu.get_cpu_capability() == "AVX2")
+    ours, _ = pair(MIN_CHANNELS, MIN_CHANNELS)
+    big = torch.randn(1, MIN_CHANNELS, 32, 32)
+    with onednn_weight_gradient():
+        assert FAST not in type(ours(big).grad_fn).__name__
+        with matmul_weight_gradient():
+            assert FAST in type(ours(big).grad_fn).__name__
+        assert FAST not in type(ours(big).grad_fn).__name__
+    assert FAST in type(ours(big).grad_fn).__name__  # the fixture's switch, restored
 
 
 def pair(cin: int, cout: int, dilation: int = 1, bias: bool = True, seed: int = 0) -> tuple[Conv2d, nn.Conv2d]:

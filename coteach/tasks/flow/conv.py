@@ -18,9 +18,11 @@ im2col copy, only the two padded copies of one image at a time, which stay in ca
 largest layers it takes 0.6 - 0.8x oneDNN's time (the same sums in another order: ~1e-5 relative).
 
 The forward pass and the input gradient stay oneDNN's (both run near the GEMM rate). The fast path
-is taken only where it pays (CPU, float32, stride 1, one group, 3x3, a map of at least
-:data:`MIN_PIXELS` pixels and both channel counts at least :data:`MIN_CHANNELS`); every other
-convolution is ``nn.Conv2d``'s own. Weights and state dicts are ``nn.Conv2d``'s.
+is taken only where it pays: on a CPU whose kernels torch dispatches as AVX2 (:data:`MATMUL_BY_DEFAULT`;
+with AVX-512 oneDNN's own weight gradient was the faster, a whole step 1.16x quicker with it), for
+float32, stride 1, one group, 3x3, a map of at least :data:`MIN_PIXELS` pixels and both channel counts
+at least :data:`MIN_CHANNELS`; every other convolution is ``nn.Conv2d``'s own. Weights and state dicts
+are ``nn.Conv2d``'s.
 """
 from __future__ import annotations
 
@@ -37,20 +39,35 @@ from torch.autograd.function import once_differentiable
 # channels, ~0.85x at 24x40 with 128, no gain at 12x20 or with 16 channels.
 MIN_PIXELS = 900
 MIN_CHANNELS = 32
-_matmul_weight_gradient = True
+#: Whether the fast path is on outside the two switches below: where torch's CPU kernels are AVX2 ones.
+#: Measured there (AMD EPYC, AVX2): a 192x320 training step 0.88 - 0.94x oneDNN's. On an AVX-512 CPU
+#: (AMD Zen 4) the same step took 1.16x oneDNN's, so oneDNN keeps the weight gradient there and on any
+#: CPU not measured (docs/decisions.md).
+MATMUL_BY_DEFAULT = torch.backends.cpu.get_cpu_capability() == "AVX2"
+_matmul_weight_gradient = MATMUL_BY_DEFAULT
 
 
 @contextlib.contextmanager
-def onednn_weight_gradient() -> Iterator[None]:
-    """Within it, every :class:`Conv2d` is plain ``nn.Conv2d`` (oneDNN's backward): for measuring the
-    two side by side, and for counting a step's FLOPs as the convolutions' own (the fast path's padded
-    products do ~2 % more)."""
+def _weight_gradient_path(matmul: bool) -> Iterator[None]:
     global _matmul_weight_gradient
-    before, _matmul_weight_gradient = _matmul_weight_gradient, False
+    before, _matmul_weight_gradient = _matmul_weight_gradient, matmul
     try:
         yield
     finally:
         _matmul_weight_gradient = before
+
+
+def onednn_weight_gradient() -> contextlib.AbstractContextManager[None]:
+    """Within it, every :class:`Conv2d` is plain ``nn.Conv2d`` (oneDNN's backward): for measuring the
+    two side by side, and for counting a step's FLOPs as the convolutions' own (the fast path's padded
+    products do ~2 % more)."""
+    return _weight_gradient_path(False)
+
+
+def matmul_weight_gradient() -> contextlib.AbstractContextManager[None]:
+    """Within it, the fast path is on wherever it applies, whatever :data:`MATMUL_BY_DEFAULT` says: for
+    measuring it on any CPU, and for testing it."""
+    return _weight_gradient_path(True)
 
 
 def channels_last(x: Tensor) -> Tensor:
