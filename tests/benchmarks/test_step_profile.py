@@ -27,3 +27,6 @@ def test_step_profile_in_miniature_prints_every_part_and_the_floor():
     # the ratio is the step over the floor, up to the JSON's rounding (0.1 ms each, the ratio to 0.001)
     rounding = 0.00005 / out["floor_s"] + 0.00005 / out["step_s"] + 0.0005 / out["step_over_floor"]
     assert abs(out["step_over_floor"] / (out["step_s"] / out["floor_s"]) - 1) <= rounding * 1.01
+    # both weight-gradient paths are timed, and the step reported is the one a run on this CPU takes
+    assert out["matmul_step_s"] > 0 and out["onednn_step_s"] > 0
+    assert out["step_s"] == (out["matmul_step_s"] if out["cpu_capability"] == "AVX2" else out["onednn_step_s"])
