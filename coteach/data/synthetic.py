@@ -96,7 +96,7 @@ class SyntheticConfig:
                                      "Middlebury, FlyingChairs, which motions to tens of px leave rare")
     small_motion_factor: float = field_with(0.125, bounds=(0.0, 1.0),
                                             help="the factor on those pairs' motions")
-    # a share of layers in shadow (see darken_layers)
+    # a share of layers in shadow (see dark_layer_gains)
     dark_layer_fraction: float = field_with(
         0.0, bounds=(0.0, 1.0), help="share of layers (the background one included) whose texture is "
                                      "multiplied by a gain from dark_gain_range: dark, faint texture, as "

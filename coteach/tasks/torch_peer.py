@@ -76,6 +76,12 @@ class OptimConfig:
                  "other parameter is frozen. Empty: all are trained")
 
 
+def _covers(prefix: str, name: str) -> bool:
+    """Whether the module or parameter ``prefix`` holds the parameter ``name`` (``reduce.1`` holds
+    ``reduce.1.weight``, not ``reduce.10.weight``)."""
+    return name == prefix or name.startswith(prefix + ".")
+
+
 def freeze_all_but(model: torch.nn.Module, prefixes: Sequence[str]) -> list[str]:
     """Freeze (``requires_grad = False``) every parameter of ``model`` not under one of ``prefixes``.
 
@@ -84,17 +90,17 @@ def freeze_all_but(model: torch.nn.Module, prefixes: Sequence[str]) -> list[str]
     ConfigError if a prefix names no parameter. Frozen parameters stay in the optimiser's groups (their
     gradient is None, so Adam leaves them as they are) and in the state dict.
     """
-    if not prefixes:
-        return [name for name, _ in model.named_parameters()]
     names = [name for name, _ in model.named_parameters()]
+    if not prefixes:
+        return names
     for prefix in prefixes:
-        if not any(n == prefix or n.startswith(prefix + ".") for n in names):
+        if not any(_covers(prefix, n) for n in names):
             tops = sorted({n.rsplit(".", 1)[0] for n in names})
             raise ConfigError(f"optim.train_only: {prefix!r} names no parameter of this network (its modules: "
                               f"{', '.join(tops[:12])}{', ...' if len(tops) > 12 else ''})")
     trained = []
     for name, param in model.named_parameters():
-        keep = any(name == p or name.startswith(p + ".") for p in prefixes)
+        keep = any(_covers(p, name) for p in prefixes)
         param.requires_grad_(keep)
         if keep:
             trained.append(name)
