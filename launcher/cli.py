@@ -14,7 +14,8 @@ from coteach.runtime.checkpoint import CheckpointError
 from coteach.runtime.coordinator import RunFailed
 from coteach.runtime.config import ConfigError
 from coteach.runtime.run_dir import RunDirError
-from launcher import evaluate as evaluate_module, export as export_module, infer as infer_module
+from launcher import adapt as adapt_module, evaluate as evaluate_module, export as export_module
+from launcher import infer as infer_module, weights as weights_module
 from launcher import monitor as monitor_module, plot as plot_module
 from launcher.errors import UsageError
 
@@ -84,6 +85,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="watch a run's live console from anywhere (its telemetry)",
                     description="Show the live console of a run that publishes telemetry "
                                 "(runtime.telemetry_bind); attaching and detaching never disturb it.")
+
+    _module_command(sub, "adapt", adapt_module, "adapt",
+                    help="fine-tune shipped weights on your own video or frames (co-teaching, no labels)",
+                    description="Adapt shipped weights to footage: a video, a folder of frames or of sequences. "
+                                "Two co-teaching peers, the last 10 %% of every sequence held back and "
+                                "reported on without ground truth, before and at every checkpoint.")
+
+    _module_command(sub, "weights", weights_module, "list_weights",
+                    help="list the shipped weights with their recipes and measured figures",
+                    description="The weights shipped in the package (--weights NAME, init_from: NAME).")
 
     _module_command(sub, "infer", infer_module, "infer",
                     help="run a trained network on image pairs, folders of frames or videos",

@@ -23,7 +23,7 @@ import numpy as np
 
 from coteach.tasks.tools import Scores, TaskTools
 from launcher.errors import UsageError
-from launcher.tools import DEFAULT_TASK, add_task_argument, predictor, task_name, task_tools
+from launcher.tools import DEFAULT_TASK, add_task_argument, add_weights_argument, predictor, task_name, task_tools
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                                             "kitti2012, kitti2015)")
     p.add_argument("--config", help="an evaluation recipe (e.g. configs/middlebury_eval.yaml) instead of --dataset")
     p.add_argument("--peer", type=int, help="which peer of the checkpoint (default 0)")
+    add_weights_argument(p)
     p.add_argument("--samples", type=int, default=16, help="synthetic: how many held-out pairs")
     p.add_argument("--json", dest="json_out", help="also write the results as JSON here")
 
@@ -114,9 +115,10 @@ def _write_json(path: str | None, data) -> None:
         print(f"coteach: results in {path}")
 
 
-def _model_source(tools: TaskTools, task: str, checkpoint: str | None, peer: int | None):
-    """(predict, label, data config of the run) of a checkpoint, or of the default weights for None."""
-    predict, label, network = predictor(tools, task, checkpoint, None, peer)
+def _model_source(tools: TaskTools, task: str, checkpoint: str | None, peer: int | None,
+                  weights: str | None = None):
+    """(predict, label, data config of the run) of a checkpoint, or of shipped weights for None."""
+    predict, label, network = predictor(tools, task, checkpoint, None, peer, weights=weights)
     assert network is not None
     return predict, f"checkpoint {label}", network.data_config
 
@@ -134,7 +136,8 @@ def evaluate_recipe(args: argparse.Namespace) -> int:
     sources = []
     checkpoint = args.checkpoint or cfg.checkpoint
     if checkpoint != "none":
-        sources.append(_model_source(tools, cfg.task, checkpoint, args.peer if args.peer is not None else cfg.peer))
+        sources.append(_model_source(tools, cfg.task, checkpoint, args.peer if args.peer is not None else cfg.peer,
+                                     getattr(args, "weights", None)))
     data_cfg = sources[0][2] if sources else None
     sources += [(tools.baseline(m), m, None) for m in cfg.methods]
     results = []
@@ -156,7 +159,8 @@ def evaluate(args: argparse.Namespace) -> int:
     task = task_name(args)
     tools = task_tools(task)
     _check_kind(tools, task, args.dataset)
-    predict, label, network = predictor(tools, task, args.checkpoint, args.method, args.peer)
+    predict, label, network = predictor(tools, task, args.checkpoint, args.method, args.peer,
+                                        weights=getattr(args, "weights", None))
     if network is not None:
         label = f"checkpoint {label}"
     samples = tools.open_samples(args.dataset, network.data_config if network else None, args.samples)

@@ -13,7 +13,7 @@ import importlib.util
 from pathlib import Path
 
 from launcher.errors import UsageError
-from launcher.tools import add_task_argument, task_name, task_tools
+from launcher.tools import add_task_argument, add_weights_argument, task_name, task_tools
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -24,6 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", required=True, choices=["torchscript", "onnx"], help="what to write")
     p.add_argument("--out", required=True, metavar="FILE", help="the file to write (e.g. flow.pt, flow.onnx)")
     p.add_argument("--peer", type=int, help="which network of the checkpoint (default 0, or the .pt file's)")
+    add_weights_argument(p)
     p.add_argument("--size", metavar="HxW", help="input height x width, multiples of the model's multiple "
                                                  "(default: the run's training size, rounded up)")
     p.add_argument("--batch", type=int, default=1, help="input batch size (default 1)")
@@ -54,7 +55,7 @@ def export(args: argparse.Namespace) -> int:
             raise UsageError(f"--opset {args.opset}: ONNX export needs opset >= {tools.min_onnx_opset} (GridSample)")
     if args.batch < 1:
         raise UsageError(f"--batch {args.batch}: must be >= 1")
-    network = tools.load(args.checkpoint, args.peer, "cpu")
+    network = tools.load(args.checkpoint, args.peer, "cpu", args.weights)
     h, w = _size(args.size, network.data_size, network.multiple)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -24,7 +24,7 @@ import numpy as np
 
 from coteach.tasks.tools import InferOptions
 from launcher.errors import UsageError
-from launcher.tools import add_task_argument, predictor, task_name, task_tools
+from launcher.tools import add_task_argument, add_weights_argument, predictor, task_name, task_tools
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -44,6 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preview", action="store_true", help="also draw the first pair's colour map in the terminal")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
     p.add_argument("--peer", type=int, help="which network of the checkpoint (default 0, or the .pt file's)")
+    add_weights_argument(p)
     p.add_argument("--kitti-png", action="store_true",
                    help="write KITTI 16-bit PNGs instead of .flo (stereo always writes KITTI disparity PNGs)")
     p.add_argument("--video", action="store_true", help="also write an mp4 per input: first view | colour map")
@@ -116,7 +117,8 @@ def infer(args: argparse.Namespace) -> int:
     elif not args.inputs:
         raise UsageError("give INPUT (see coteach infer --help), or --example")
     sources = tools.sources(args.inputs)           # input errors before the model is loaded
-    predict, label, _ = predictor(tools, task, args.checkpoint, args.method, args.peer, args.device)
+    predict, label, _ = predictor(tools, task, args.checkpoint, args.method, args.peer, args.device,
+                                 args.weights)
     options = InferOptions(kitti_png=args.kitti_png, max_value=args.max_value)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

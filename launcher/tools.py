@@ -39,14 +39,19 @@ def check_method(tools: TaskTools, task: str, method: str) -> None:
         raise UsageError(f"--method {method}: not a method of the {task} task (one of {', '.join(tools.methods)})")
 
 
+def add_weights_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--weights", metavar="NAME", help="shipped weights to use instead of a checkpoint (default: the "
+                                                     "task's general ones; `coteach weights` lists them)")
+
+
 def predictor(tools: TaskTools, task: str, checkpoint: Optional[str], method: Optional[str], peer: Optional[int],
-              device: str = "cpu") -> tuple[Predict, str, Optional[Network]]:
+              device: str = "cpu", weights: Optional[str] = None) -> tuple[Predict, str, Optional[Network]]:
     """(predict, label, network) of ``--method`` (network None) or of ``--checkpoint`` (None: the task's
-    default weights, which a task may not have: its load says so)."""
+    shipped weights ``weights``, default its general ones, which a task may not have: its load says so)."""
     if method:
         check_method(tools, task, method)
-        if checkpoint:
-            raise UsageError("give --checkpoint or --method, not both")
+        if checkpoint or weights:
+            raise UsageError(f"give --{'checkpoint' if checkpoint else 'weights'} or --method, not both")
         return tools.baseline(method), method, None
-    network = tools.load(checkpoint, peer, device)
+    network = tools.load(checkpoint, peer, device, weights)
     return network.predict, network.label, network

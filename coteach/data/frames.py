@@ -11,11 +11,20 @@ The frames are counted once by decoding the file (container headers are often wr
 single sequential decode, random access seeks (``CAP_PROP_POS_FRAMES``) and checks where it landed,
 falling back to decoding from the start when the container cannot seek exactly.
 :func:`extract_frames` writes a video's frames to a folder, for repeated random-access training.
+
+``hold_back``: the last share of every sequence's frames (:func:`held_back_count`, at least two frames
+when the share is above 0) is kept from training: ``part="train"`` gives the pairs of the frames before
+them, ``part="held"`` the pairs among them (``coteach adapt``'s report); the pair that would join the
+two parts is in neither, so no held-back frame is ever in a training pair.
 """
 from __future__ import annotations
 
+import fnmatch
+import math
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Literal
+
+Part = Literal["train", "held"]
 
 import cv2
 import numpy as np
@@ -28,31 +37,60 @@ FRAMES_LAYOUT = Layout("frame folder", "<root>/<frame>.png (or .jpg, ...) in ord
                        "coteach.data.frames.extract_frames)")
 
 
+def held_back_count(frames: int, hold_back: float) -> int:
+    """How many of a sequence's last ``frames`` are held back: ``ceil(hold_back * frames)``, at least 2
+    (one pair) when ``hold_back > 0``, at most all of them."""
+    if hold_back <= 0:
+        return 0
+    return min(frames, max(2, math.ceil(hold_back * frames)))
+
+
+def split_range(frames: int, hold_back: float, part: Part) -> range:
+    """The frame indices of ``part`` of a sequence of ``frames`` frames (module docstring)."""
+    held = held_back_count(frames, hold_back)
+    return range(0, frames - held) if part == "train" else range(frames - held, frames)
+
+
 class FrameFolder(FlowDataset):
     """Consecutive frames of one or more folders of images (unlabelled)."""
 
     def __init__(self, root: str | Path, recursive: bool = True, skip_bad: bool = False,
-                 dataset: str = "frame folder", layout: Layout = FRAMES_LAYOUT):
+                 dataset: str = "frame folder", layout: Layout = FRAMES_LAYOUT, hold_back: float = 0.0,
+                 part: Part = "train", sequences: tuple[str, ...] | None = None):
         root = Path(root)
         require_dir(layout, root)
-        sequences: list[tuple[str, list[Path]]] = []
+        found: list[tuple[str, list[Path]]] = []
         top = list_images(root)
         if top:
-            sequences.append(("", top))
+            found.append(("", top))
         elif recursive:
             for d in sorted((p for p in root.rglob("*") if p.is_dir()), key=lambda p: str(p)):
                 frames = list_images(d)
                 if frames:
-                    sequences.append((d.relative_to(root).as_posix(), frames))
+                    found.append((d.relative_to(root).as_posix(), frames))
+        if sequences:
+            chosen = [(s, f) for s, f in found if any(fnmatch.fnmatchcase(s, pattern) for pattern in sequences)]
+            if not chosen:
+                raise layout.error(root, f"no sequence under {root} matches {', '.join(sequences)} (there are: "
+                                         f"{', '.join(s or '.' for s, _ in found[:8])}{', ...' if len(found) > 8 else ''})")
+            found = chosen
+        sequences_found = found
         self.pairs: list[tuple[Path, Path]] = []
         names: list[str] = []
-        for seq, frames in sequences:
+        for seq, frames in sequences_found:
+            kept = split_range(len(frames), hold_back, part)
+            frames = frames[kept.start:kept.stop]
             for a, b in zip(frames, frames[1:]):
                 self.pairs.append((a, b))
                 names.append(f"{seq}/{a.stem}" if seq else a.stem)
         if not self.pairs:
+            if hold_back > 0 and sequences_found:
+                raise layout.error(root, f"no {'training' if part == 'train' else 'held-back'} pair under {root} "
+                                         f"once the last {hold_back:.0%} of each sequence is held back (each "
+                                         f"sequence needs at least 4 frames)")
             raise layout.error(root, f"no folder with two or more frames under {root}")
-        self.sequences = [s for s, _ in sequences]
+        self.sequences = [s for s, _ in sequences_found]
+        self.frame_counts = {s: len(f) for s, f in sequences_found}
         super().__init__(dataset, names, self._load, skip_bad)
 
     def _load(self, index: int) -> FlowSample:
@@ -64,7 +102,7 @@ class VideoFile(FlowDataset):
     """Consecutive frames ``(i, i + step)`` of a video file (unlabelled); names ``"<stem>/<i:06d>"``."""
 
     def __init__(self, path: str | Path, step: int = 1, max_frames: int | None = None,
-                 skip_bad: bool = False):
+                 skip_bad: bool = False, hold_back: float = 0.0, part: Part = "train"):
         self.path = Path(path)
         if step < 1:
             raise ValueError(f"step must be >= 1, got {step}")
@@ -82,8 +120,14 @@ class VideoFile(FlowDataset):
             raise DatasetError(f"video {self.path}: {n} decodable frame(s), a pair needs {step + 1}; "
                                f"corrupt or unsupported codec?")
         self.frame_count, self.step = n, step
+        kept = split_range(n, hold_back, part)
+        self.first = kept.start
+        if len(kept) < step + 1:
+            raise DatasetError(f"video {self.path}: {n} frames leave no {part} pair once the last "
+                               f"{hold_back:.0%} are held back")
         super().__init__(f"video {self.path.name}",
-                         [f"{self.path.stem}/{i:06d}" for i in range(n - step)], self._load, skip_bad)
+                         [f"{self.path.stem}/{i:06d}" for i in range(kept.start, kept.stop - step)], self._load,
+                         skip_bad)
 
     def _open(self) -> cv2.VideoCapture:
         cap = cv2.VideoCapture(str(self.path))
@@ -128,13 +172,13 @@ class VideoFile(FlowDataset):
         return self._read()
 
     def _load(self, index: int) -> FlowSample:
-        a = self.frame(index)
-        b = self.frame(index + self.step)
+        a = self.frame(self.first + index)
+        b = self.frame(self.first + index + self.step)
         return FlowSample(self.names[index], a, b)
 
     def __iter__(self) -> Iterator[FlowSample]:
         """All pairs in order with one sequential decode (each frame decoded once)."""
-        if self.step != 1:
+        if self.step != 1 or self.first:
             yield from super().__iter__()
             return
         self._close()

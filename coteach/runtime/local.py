@@ -31,7 +31,7 @@ from coteach.runtime.schedule import StepPlan
 from coteach.runtime.steps import PeerOutcome, newest_commit, run_steps
 from coteach.runtime.task import Task, TaskPeer
 from coteach.runtime.topology import route
-from coteach.runtime.warm_start import warm_start
+from coteach.runtime.warm_start import shipped_networks_of, warm_start
 
 
 @dataclass
@@ -107,7 +107,8 @@ class LocalRuntime:
         self.peers: list[TaskPeer] = [make(r) for r in range(rt.peers)]
         if run.init_from:
             for rank, peer in enumerate(self.peers):
-                warm_start(peer, run.init_from, rank, run.init_new_parameters)
+                warm_start(peer, run.init_from, rank, run.init_new_parameters, shipped_networks_of(task),
+                           run.seed, run.init_perturbation)
         self.source = StepSource(task, run.seed, run.batch_size, run.schedule.epoch_size)
         self._stop_requested = False
         self.nonfinite: set[int] = set()  # ranks whose last losses were not finite

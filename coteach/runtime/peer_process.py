@@ -45,7 +45,7 @@ from coteach.runtime.run_config import RunConfig, peer_seed
 from coteach.runtime.schedule import plan_step
 from coteach.runtime.sockets import CurveKeys, peer_socket
 from coteach.runtime.task import ArraySpec, Task, TaskPeer
-from coteach.runtime.warm_start import warm_start
+from coteach.runtime.warm_start import shipped_networks_of, warm_start
 
 TaskBuilder = Callable[[str], tuple[Task, RunConfig]]
 
@@ -234,7 +234,8 @@ class PeerProcess:
         device = peer_device(rt.device, self._device_index(self.rank))
         self.peer = self.task.make_peer(self.rank, peer_seed(self.run.seed, self.rank), device)
         if self.run.init_from:
-            warm_start(self.peer, self.run.init_from, self.rank, self.run.init_new_parameters)
+            warm_start(self.peer, self.run.init_from, self.rank, self.run.init_new_parameters,
+                       shipped_networks_of(self.task), self.run.seed, self.run.init_perturbation)
         print(f"coteach peer {self.rank}: pid {os.getpid()} core {core} device {device}", file=sys.stderr, flush=True)
         return msg
 

@@ -75,8 +75,12 @@ class RunConfig:
     batch_size: int = field_with(4, bounds=(1, 4096))
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
-    init_from: Optional[str] = field_with(None, help="a run folder whose networks this run starts from "
-                                                      "(weights only; see coteach/runtime/warm_start.py)")
+    init_from: Optional[str] = field_with(None, help="a run folder whose networks this run starts from, or the "
+                                                      "name of weights the task ships (weights only; see "
+                                                      "coteach/runtime/warm_start.py)")
+    init_perturbation: float = field_with(
+        0.05, bounds=(0.0, 1.0), help="with init_from: peers past the source's networks start from a copy moved "
+                                       "by noise of this share of each tensor's std, so co-teaching peers differ")
     init_new_parameters: bool = field_with(
         False, help="with init_from: parameters this run's networks have and init_from's lack (a module this "
                     "stage adds) keep their fresh initialisation instead of being an error")

@@ -117,3 +117,7 @@ class Task(Protocol):
 
     def make_peer(self, rank: int, seed: int, device: str = "cpu") -> TaskPeer:
         """A fresh network for peer ``rank``, initialised from ``seed``."""
+
+    # Optional: ``shipped_networks(name) -> list of peer states | None``, the networks of the weights the
+    # task ships as ``name`` (``init_from: NAME``, coteach/runtime/warm_start.py); None for a name it
+    # does not ship. A task without it can start only from run folders.

@@ -1,10 +1,16 @@
-"""Starting a run's networks from another run's trained ones (``init_from``): a fine-tuning stage.
+"""Starting a run's networks from trained ones (``init_from``): a fine-tuning stage.
 
-``init_from`` names a run folder (its latest committed checkpoint) or a checkpoint manifest. Peer ``i``
-starts from network ``i mod n`` of that checkpoint's ``n`` networks, weights only: the optimiser and
-the schedule start afresh (ARFlow's and the paper's fine-tuning). Each file is checked against the
-manifest's sha256 before it is loaded (``weights_only``), as on resume. Across hosts the path must exist
-on every worker's host.
+``init_from`` names a run folder (its latest committed checkpoint), a checkpoint manifest, or weights the
+task ships by name (``init_from: general``: the task's :meth:`~coteach.runtime.task.Task.shipped_networks`).
+Peer ``i`` starts from network ``i mod n`` of the source's ``n`` networks, weights only: the optimiser and
+the schedule start afresh (ARFlow's and the paper's fine-tuning). Each file is checked against its
+sha256 before it is loaded (``weights_only``), as on resume. Across hosts the path must exist on every
+worker's host.
+
+Co-teaching needs networks that differ: when the source has fewer networks than the run has peers, peer
+``i >= n`` starts from network ``i mod n`` with every floating-point tensor ``w`` of its state moved by
+Gaussian noise of standard deviation ``init_perturbation * std(w)``, drawn from ``(seed, i)`` (so the run
+stays a function of its config); the measured effect of the default is in docs/decisions.md.
 
 With ``init_new_parameters`` a stage may add modules (the flow task's finer output level, say): the
 parameters ``init_from`` lacks keep this run's fresh initialisation, and the peer names them on stderr.
@@ -12,12 +18,23 @@ parameters ``init_from`` lacks keep this run's fresh initialisation, and the pee
 from __future__ import annotations
 
 import os
+import re
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Mapping, Optional
 
 from coteach.runtime.checkpoint import CheckpointError, Manifest, read_latest
 from coteach.runtime.task import TaskPeer
+
+#: ``name -> the states of the shipped networks`` (a task's ``shipped_networks``), None if it ships none
+ShippedNetworks = Callable[[str], Optional[list]]
+
+_NAME = re.compile(r"[a-z][a-z0-9_-]{0,63}")
+
+
+def is_weights_name(init_from: str) -> bool:
+    """Whether ``init_from`` names shipped weights (a bare lower-case name, no such path here)."""
+    return bool(_NAME.fullmatch(init_from)) and not Path(init_from).exists()
 
 
 def _manifest(init_from: str) -> tuple[Path, Manifest]:
@@ -31,28 +48,70 @@ def _manifest(init_from: str) -> tuple[Path, Manifest]:
     return path, read_latest(path)
 
 
-def warm_start_state(init_from: str | os.PathLike, rank: int) -> dict[str, Any]:
-    """The state of the network peer ``rank`` starts from (network ``rank mod n`` of the checkpoint)."""
-    run_dir, manifest = _manifest(str(init_from))
-    ranks = sorted(p.rank for p in manifest.peers)
-    return manifest.load_peer(run_dir, ranks[rank % len(ranks)])
+def shipped_networks_of(task: object) -> ShippedNetworks | None:
+    """The task's optional ``shipped_networks`` hook (:class:`~coteach.runtime.task.Task`), or None."""
+    return getattr(task, "shipped_networks", None)
 
 
-def warm_start(peer: TaskPeer, init_from: str | os.PathLike, rank: int, new_parameters: bool = False) -> None:
+def perturbed(state: Any, scale: float, seed: int, rank: int) -> Any:
+    """``state`` with every floating tensor of more than one element ``w`` moved by
+    ``N(0, (scale * std(w))^2)`` noise from one generator seeded by ``(seed, rank)``, in key order."""
+    import torch
+
+    gen = torch.Generator().manual_seed(seed * 100_003 + rank * 7_919 + 17)
+
+    def move(value: Any) -> Any:
+        if isinstance(value, Mapping):
+            return {k: move(value[k]) for k in value}
+        if isinstance(value, torch.Tensor) and value.is_floating_point() and value.numel() > 1:
+            std = float(value.float().std())
+            noise = torch.randn(value.shape, generator=gen, dtype=torch.float32) * (scale * std)
+            return (value.float() + noise).to(value.dtype)
+        return value
+
+    return move(state)
+
+
+def warm_start_state(init_from: str | os.PathLike, rank: int, shipped: ShippedNetworks | None = None,
+                     seed: int = 0, perturbation: float = 0.0) -> dict[str, Any]:
+    """The state of the network peer ``rank`` starts from (network ``rank mod n`` of the source; peers
+    past the source's networks perturbed, module docstring)."""
+    source = str(init_from)
+    if is_weights_name(source):
+        states = shipped(source) if shipped is not None else None
+        if not states:
+            raise CheckpointError(f"init_from: {source!r} is neither a run folder nor weights this task ships "
+                                  f"(`coteach weights` lists them)")
+        n = len(states)
+        state = states[rank % n]
+    else:
+        run_dir, manifest = _manifest(source)
+        ranks = sorted(p.rank for p in manifest.peers)
+        n = len(ranks)
+        state = manifest.load_peer(run_dir, ranks[rank % n])
+    if rank >= n and perturbation > 0:
+        state = perturbed(state, perturbation, seed, rank)
+    return state
+
+
+def warm_start(peer: TaskPeer, init_from: str | os.PathLike, rank: int, new_parameters: bool = False,
+               shipped: ShippedNetworks | None = None, seed: int = 0, perturbation: float = 0.0) -> None:
     """Load the weights (not the optimiser state) of ``init_from``'s network for ``rank`` into ``peer``;
-    ``new_parameters``: those ``init_from`` lacks keep their fresh initialisation."""
+    ``new_parameters``: those ``init_from`` lacks keep their fresh initialisation; ``shipped``, ``seed``,
+    ``perturbation``: as :func:`warm_start_state`."""
     load = getattr(peer, "load_weights", None)
     if load is None:
         raise CheckpointError(f"init_from: this task's networks cannot start from a checkpoint "
                               f"({type(peer).__name__} has no load_weights)")
+    state = warm_start_state(init_from, rank, shipped, seed, perturbation)
     try:
         if new_parameters:
-            fresh = load(warm_start_state(init_from, rank), new_parameters=True) or []
+            fresh = load(state, new_parameters=True) or []
             if fresh:
                 print(f"coteach peer {rank}: {len(fresh)} parameters are new in this run and start fresh "
                       f"({', '.join(fresh[:6])}{', ...' if len(fresh) > 6 else ''})", file=sys.stderr, flush=True)
         else:
-            load(warm_start_state(init_from, rank))
+            load(state)
     except (KeyError, RuntimeError) as exc:
         raise CheckpointError(f"init_from {init_from}: its networks do not fit this run's "
                               f"({str(exc).strip().splitlines()[0][:200]})") from None

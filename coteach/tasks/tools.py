@@ -91,10 +91,14 @@ class TaskTools(Protocol):
     min_onnx_opset: int                # the lowest ONNX opset :meth:`export` can write
     primary: str                       # the key of ``Scores.result`` that ranks networks, lower is better
     default_weights: Path              # the task's default-weights folder (coteach/tasks/default_weights.py)
+    shipped_weights: dict[str, Path]   # name -> folder of every set of weights it ships, the default first
+    adaptation: Optional["Adaptation"]  # ``coteach adapt`` of this task, None if it has none
 
-    def load(self, checkpoint: Optional[str], peer: Optional[int], device: str = "cpu") -> Network:
-        """The network of ``checkpoint`` (coteach/tasks/trained.py says what it may be); None: the task's
-        default weights, or a CheckpointError saying there are none and what to pass."""
+    def load(self, checkpoint: Optional[str], peer: Optional[int], device: str = "cpu",
+             weights: Optional[str] = None) -> Network:
+        """The network of ``checkpoint`` (coteach/tasks/trained.py says what it may be); None: network
+        ``peer`` of the shipped weights ``weights`` (None: the default ones), or a CheckpointError saying
+        there are none and what to pass."""
         ...
 
     def baseline(self, method: str) -> Predict:
@@ -131,4 +135,36 @@ class TaskTools(Protocol):
                opset: int) -> str:
         """Write ``network`` traced for ``batch`` inputs of ``height x width`` (multiples of
         ``network.multiple``) to ``path``; returns the graph's signature for the user (inputs -> output)."""
+        ...
+
+
+class Adaptation(Protocol):
+    """What ``coteach adapt`` asks of a task (flow's: coteach/tasks/flow/adapt.py, which documents each step).
+    ``footage`` and ``plan`` are the task's own objects; the launcher passes them back and prints
+    ``plan.describe()``."""
+
+    quality_keys: tuple[str, ...]      # the figures :meth:`quality` returns, in report order
+
+    def inspect(self, source: str, patterns: list[str]) -> Any:
+        """The checked footage of ``source`` (a DatasetError naming the problem; nothing written)."""
+        ...
+
+    def plan(self, footage: Any, device: str, steps: Optional[int], minutes: Optional[float],
+             crop: Optional[tuple[int, int]], batch: Optional[int]) -> Any:
+        ...
+
+    def write_frames(self, footage: Any, run_dir: Path) -> Path:
+        """The folder of frames to train from (a video's written under ``run_dir``)."""
+        ...
+
+    def config(self, base: dict[str, Any], weights: str, frames_root: Path, sequences: list[str], plan: Any,
+               seed: int) -> dict[str, Any]:
+        """The run's config mapping from the shipped weights' config ``base``."""
+        ...
+
+    def held_back_pairs(self, frames_root: Path, sequences: list[str], limit: int) -> list:
+        ...
+
+    def quality(self, predict: Predict, pairs: list) -> dict[str, float]:
+        """The no-ground-truth figures of ``predict`` on ``pairs`` (and ``pairs``: how many)."""
         ...

@@ -81,7 +81,7 @@ def test_the_build_context_holds_only_what_the_image_needs():
 
     copied = re.findall(r"^COPY (\S+) ", (DOCKER / "Dockerfile").read_text(), re.M)
     assert set(copied) == {"pyproject.toml", "README.md", "coteach", "launcher", "docker/entrypoint.py"}
-    for path in [*copied, "coteach/configs/demo.yaml", "coteach/tasks/flow/default_weights/recipe.json"]:
+    for path in [*copied, "coteach/configs/demo.yaml", "coteach/tasks/flow/weights/general/recipe.json"]:
         assert sent(path), path
     for path in ["runs/x/metrics.jsonl", ".venv/bin/python", ".git/HEAD", "docker/keys/peer0.key_secret", "keys/x",
                  "coteach/__pycache__/x.pyc", "tests/cluster/test_docker.py"]:

@@ -22,7 +22,11 @@ def test_peers_start_from_the_source_networks_with_a_fresh_optimiser(tmp_path):
     run = dataclasses.replace(toy_run(peers=3, topology="ring"), init_from=str(tmp_path / "a"))
     rt = LocalRuntime(toy_task(run), run, tmp_path / "b", run_id="r2", config_hash="h2")
     for rank, peer in enumerate(rt.peers):  # network rank mod 2 of the source
-        assert torch.equal(peer.weight, source.peers[rank % 2].weight)
+        if rank < 2:
+            assert torch.equal(peer.weight, source.peers[rank].weight)
+        else:  # past the source's networks: a perturbed copy, so that co-teaching peers differ
+            moved = (peer.weight - source.peers[0].weight).detach()
+            assert 0 < float(moved.abs().max()) < 0.5 * float(source.peers[0].weight.std()), moved
         assert not peer.optimizer.state  # nothing carried over from the source's Adam
     fresh = LocalRuntime(toy_task(toy_run(peers=3, topology="ring")), toy_run(peers=3, topology="ring"),
                          tmp_path / "c", run_id="r3", config_hash="h3")
@@ -43,3 +47,30 @@ def test_a_source_with_other_shapes_is_refused(tmp_path):
     other = ToyTask(ToyConfig(ToyData(dim=6, samples=64)), run)
     with pytest.raises(CheckpointError, match="do not fit"):
         LocalRuntime(other, run, tmp_path / "b", run_id="r", config_hash="h")
+
+
+def test_peers_past_the_source_s_networks_are_perturbed_by_the_seed_alone(tmp_path):
+    """One source network, three peers: peer 0 is the copy, peers 1 and 2 differ from it and from each
+    other by noise of init_perturbation x each tensor's std; the same seed gives the same peers, and
+    init_perturbation 0 gives exact copies."""
+    _train(toy_run(peers=1, topology="self"), tmp_path / "a")
+
+    def peers(seed, perturbation, folder):
+        run = dataclasses.replace(toy_run(peers=3, topology="ring"), init_from=str(tmp_path / "a"), seed=seed,
+                                  init_perturbation=perturbation)
+        return [p.weight.detach().clone() for p in LocalRuntime(toy_task(run), run, tmp_path / folder, run_id="r",
+                                                                 config_hash="h").peers]
+
+    a, b, c = peers(0, 0.05, "b"), peers(0, 0.05, "c"), peers(1, 0.05, "d")
+    assert all(torch.equal(x, y) for x, y in zip(a, b))
+    assert not torch.equal(a[1], a[2]) and not torch.equal(a[1], c[1]) and torch.equal(a[0], c[0])
+    std = float(a[0].std())
+    for moved in (a[1] - a[0], a[2] - a[0]):
+        assert 0 < float(moved.std()) < 0.2 * std
+    assert all(torch.equal(w, a[0]) for w in peers(0, 0.0, "e"))
+
+
+def test_init_from_a_name_the_task_does_not_ship_is_one_clear_error(tmp_path):
+    run = dataclasses.replace(toy_run(), init_from="nosuchweights")
+    with pytest.raises(CheckpointError, match="'nosuchweights' is neither a run folder nor weights this task ships"):
+        LocalRuntime(toy_task(run), run, tmp_path / "b", run_id="r", config_hash="h")

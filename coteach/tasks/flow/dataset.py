@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from coteach.data.synthetic import SyntheticConfig, SyntheticSample, make_sample
+from coteach.data.base import DatasetError
 from coteach.runtime.config import ConfigError, field_with
 
 VALIDATION_OFFSET = 10_000_000
@@ -45,8 +46,16 @@ class DataConfig:
     sintel_pass: Literal["clean", "final", "both"] = field_with("clean", help="kind sintel: which pass(es)")
     split: Literal["training", "testing"] = field_with("training", help="kitti*/sintel: which split's frames")
     skip_bad: bool = field_with(False, help="skip unreadable samples with a counted warning")
+    sequences: Optional[tuple[str, ...]] = field_with(None, help="kind frames: train only on the sequences "
+                                                                 "(sub-folders) matching these patterns, e.g. [kitti_*]")
+    hold_back: float = field_with(0.0, bounds=(0.0, 0.5), help="kinds frames and video: the last share of every "
+                                                              "sequence's frames is never trained on (coteach adapt "
+                                                              "reports on them)")
 
     def validate(self) -> None:
+        if self.hold_back > 0 and self.kind not in ("frames", "video"):
+            raise ConfigError(f"data.hold_back: {self.hold_back} applies to kinds frames and video, not "
+                              f"{self.kind!r}; set it to 0")
         if self.kind == "synthetic":
             return
         if self.kind == "video" and not self.root:
@@ -107,11 +116,18 @@ def random_crop(img1: np.ndarray, img2: np.ndarray, size: tuple[int, int],
     return (np.ascontiguousarray(img1[y:y + h, x:x + w]), np.ascontiguousarray(img2[y:y + h, x:x + w]))
 
 
-def open_frames(cfg: DataConfig):
-    """The unlabelled reader of ``cfg.kind`` (a DatasetError names a missing folder or a wrong layout)."""
+def open_frames(cfg: DataConfig, part: str = "train"):
+    """The unlabelled reader of ``cfg.kind`` (a DatasetError names a missing folder or a wrong layout);
+    ``part``: with ``data.hold_back``, the training pairs or the held-back ones (coteach/data/frames.py)."""
     from coteach.data import readers
 
     options: dict = {"skip_bad": cfg.skip_bad}
+    if cfg.hold_back > 0:
+        options.update(hold_back=cfg.hold_back, part=part)
+    if cfg.sequences:
+        if cfg.kind != "frames":
+            raise DatasetError(f"data.sequences applies to kind frames, not {cfg.kind!r}")
+        options["sequences"] = tuple(cfg.sequences)
     if cfg.kind.startswith("kitti20"):
         options["split"] = cfg.split
     elif cfg.kind == "sintel":

@@ -1,9 +1,10 @@
-"""The default AMFlow shipped in the package, used by ``coteach infer`` / ``eval`` / ``export`` without
-``--checkpoint``: one network of a co-teaching run (configs/full_model.yaml), chosen and written by
-``benchmarks/ship_default.py``.
+"""The AMFlow weights shipped in the package, by name: ``general`` (the default of ``coteach infer`` /
+``eval`` / ``export`` / ``adapt`` without ``--checkpoint``) and ``kitti`` (``general`` adapted to real
+KITTI driving frames), each a folder ``coteach/tasks/flow/weights/<name>/`` as
+coteach/tasks/default_weights.py describes (config.yaml, the networks, recipe.json with their sha256).
 
-:data:`DEFAULT_DIR` (``coteach/tasks/flow/default_weights/``) is a default-weights folder as every task
-has (``config.yaml``, ``weights.pt``, ``recipe.json`` with the weights' sha256: coteach/tasks/default_weights.py).
+``--weights NAME`` picks one on the command line and ``init_from: NAME`` starts a fine-tune from one;
+``coteach weights`` lists them with their recipes and measured figures.
 """
 from __future__ import annotations
 
@@ -14,9 +15,17 @@ import torch
 
 from coteach.tasks.default_weights import read_default, save_default  # noqa: F401  (save_default: re-exported)
 from coteach.tasks.default_weights import read_recipe as _read_recipe
+from coteach.tasks.default_weights import shipped_folders
 from coteach.tasks.flow.trained_network import TASK, TrainedFlow, build_model
 
-DEFAULT_DIR = Path(__file__).resolve().parent / "default_weights"
+WEIGHTS_ROOT = Path(__file__).resolve().parent / "weights"
+DEFAULT_NAME = "general"
+DEFAULT_DIR = WEIGHTS_ROOT / DEFAULT_NAME
+
+
+def shipped() -> dict[str, Path]:
+    """name -> folder of every shipped set of flow weights, the default first."""
+    return shipped_folders(WEIGHTS_ROOT, DEFAULT_NAME)
 
 
 def read_recipe(folder: Path = DEFAULT_DIR) -> dict[str, Any]:
@@ -24,12 +33,16 @@ def read_recipe(folder: Path = DEFAULT_DIR) -> dict[str, Any]:
     return _read_recipe(folder)
 
 
-def load_default(device: str = "cpu", folder: Path = DEFAULT_DIR) -> TrainedFlow:
-    """The shipped network in eval mode on ``device`` (CheckpointError if missing or altered)."""
-    shipped = read_default(folder, TASK)
-    cfg, recipe = shipped.config, shipped.recipe
-    model = build_model(cfg.task_config.model, {"model": shipped.model}, shipped.weights_file, folder / "config.yaml")
+def load_default(device: str = "cpu", folder: Path = DEFAULT_DIR, network: int = 0) -> TrainedFlow:
+    """Network ``network`` of the shipped weights in ``folder``, in eval mode on ``device``
+    (CheckpointError if missing or altered)."""
+    shipped_weights = read_default(folder, TASK, network=network)
+    cfg, recipe = shipped_weights.config, shipped_weights.recipe
+    model = build_model(cfg.task_config.model, {"model": shipped_weights.model}, shipped_weights.weights_file,
+                        folder / "config.yaml")
     model.to(torch.device(device))
+    label = ("the default weights" if folder.name == DEFAULT_NAME else f"the {folder.name} weights") + (
+        f" network {network}" if network else "")
     return TrainedFlow(model, cfg.task_config.model, folder, str(recipe.get("run_id", "default")),
-                       int(recipe.get("step", 0)), int(recipe.get("peer", 0)),
-                       tuple(cfg.task_config.data.size), label="the default weights (coteach/tasks/flow/default_weights)")
+                       int(recipe.get("step", 0)), network, tuple(cfg.task_config.data.size),
+                       label=f"{label} ({folder.name}: coteach/tasks/flow/weights/{folder.name})")

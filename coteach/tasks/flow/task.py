@@ -65,6 +65,14 @@ class FlowTask:
         self.run = run
         self.pairs = TrainingPairs(cfg.data)
 
+    def shipped_networks(self, name: str) -> list | None:
+        """The networks of the flow weights shipped as ``name`` (``init_from: general``), None if none."""
+        from coteach.tasks.default_weights import read_networks
+        from coteach.tasks.flow.default_model import shipped
+
+        folder = shipped().get(name)
+        return None if folder is None else read_networks(folder)
+
     # -- data (coordinator side) ---------------------------------------------------------------
     def dataset_size(self) -> int:
         return len(self.pairs)

@@ -95,10 +95,23 @@ class FlowTools:
         return MIN_ONNX_OPSET
 
     # -- networks and methods -------------------------------------------------------------------
-    def load(self, checkpoint: Optional[str], peer: Optional[int], device: str = "cpu") -> Network:
+    @property
+    def shipped_weights(self) -> dict[str, Path]:
+        from coteach.tasks.flow.default_model import shipped
+
+        return shipped()
+
+    @property
+    def adaptation(self):
+        from coteach.tasks.flow.adapt import ADAPTATION
+
+        return ADAPTATION
+
+    def load(self, checkpoint: Optional[str], peer: Optional[int], device: str = "cpu",
+             weights: Optional[str] = None) -> Network:
         from coteach.tasks.flow.trained import load_trained
 
-        return network(load_trained(checkpoint, peer, device))
+        return network(load_trained(checkpoint, peer, device, weights))
 
     def baseline(self, method: str) -> Predict:
         from coteach.eval.baselines import baseline

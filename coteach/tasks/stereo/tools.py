@@ -99,9 +99,21 @@ class StereoTools:
         return MIN_ONNX_OPSET
 
     # -- networks and methods -------------------------------------------------------------------
-    def load(self, checkpoint: Optional[str], peer: Optional[int], device: str = "cpu") -> Network:
+    @property
+    def shipped_weights(self) -> dict[str, Path]:
+        return {"general": self.default_weights}
+
+    adaptation = None
+
+    def load(self, checkpoint: Optional[str], peer: Optional[int], device: str = "cpu",
+             weights: Optional[str] = None) -> Network:
+        from coteach.runtime.checkpoint import CheckpointError
         from coteach.tasks.stereo.trained import load_trained_stereo
 
+        if weights not in (None, "general"):
+            raise CheckpointError(f"unknown weights {weights!r}: the stereo task ships general only")
+        if weights is not None and checkpoint is not None:
+            raise CheckpointError(f"--weights {weights} and --checkpoint {checkpoint}: give one of them")
         return network(load_trained_stereo(checkpoint, peer, device))
 
     def baseline(self, method: str) -> Predict:
