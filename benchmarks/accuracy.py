@@ -121,6 +121,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--markdown", help="also write the Markdown report here (e.g. BENCHMARKS.md)")
     p.add_argument("--from-json", metavar="FILE", help="reuse the variants and baselines of an earlier run's "
                    "JSON; only re-score the shipped default weights and rewrite the report")
+    p.add_argument("--shipped", nargs="+", metavar="NAME", help="train nothing: score these shipped weights (every "
+                   "network) and OpenCV's methods on the same pairs, in this run")
+    p.add_argument("--runs", nargs="+", metavar="RUN", default=[], help="with --shipped: also every network of these "
+                   "run folders' latest checkpoints (e.g. a pair-vs-self study)")
     args = p.parse_args(argv)
     known = {v.name for v in VARIANTS}
     args.variant_list = [v for v in VARIANTS if v.name in args.variants.split(",")]
@@ -455,9 +459,55 @@ def write_report(path: Path, table: str) -> None:
     path.write_text(table + kept, encoding="utf-8")
 
 
+def score_shipped(args: argparse.Namespace) -> dict:
+    """``--shipped``: the named weights' networks, ``--runs``' networks and OpenCV's methods on the same pairs."""
+    import torch
+
+    from coteach.tasks.default_weights import network_files, read_recipe
+    from coteach.tasks.flow.tools import TOOLS
+
+    datasets, skipped = load_datasets(args)
+    torch.set_num_threads(args.threads)
+    results: dict = {"command": shlex.join(["python", "benchmarks/accuracy.py", *sys.argv[1:]]),
+                     "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+                     "datasets": {k: len(v) for k, v in datasets.items()}, "skipped_datasets": skipped,
+                     "weights": {}, "runs": {}, "baselines": {}}
+    rows = []
+    for name in args.shipped:
+        folder = TOOLS.shipped_weights[name]
+        count = len(network_files(folder, read_recipe(folder)))
+        networks = [score(TOOLS.load(None, k, weights=name).predict, datasets) for k in range(count)]
+        results["weights"][name] = {"networks": networks, "mean": means(networks, datasets)}
+        rows.append((f"{name} (shipped, {count} network{'s' if count > 1 else ''})", means(networks, datasets)))
+    for run_dir in args.runs:
+        from coteach.runtime.checkpoint import read_latest
+
+        manifest = read_latest(Path(run_dir))
+        networks = [score(model_predictor(run_dir, p.rank)[0], datasets) for p in manifest.peers]
+        results["runs"][run_dir] = {"step": manifest.step, "networks": networks, "mean": means(networks, datasets)}
+        rows.append((f"{run_dir} step {manifest.step}", means(networks, datasets)))
+    for key, what in BASELINES:
+        scores = score(baseline(key, threads=args.threads), datasets)
+        results["baselines"][key] = {"what": what, "mean": scores}
+        rows.append((what, scores))
+    print("| | " + " | ".join(DATASET_TITLES[d] + (" (AEPE / Fl)" if d.startswith("kitti") else "") for d in datasets)
+          + " |\n|---|" + "---|" * len(datasets))
+    for label, mean in rows:
+        print(f"| {label} | " + " | ".join(
+            f"{mean[d]['aepe']:.3f}" + (f" / {100 * mean[d]['fl_all']:.1f} %" if d.startswith("kitti") else "")
+            for d in datasets) + " |")
+    return results
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     json_path = Path(args.json or Path(args.out) / "accuracy.json")
+    if args.shipped:
+        results = score_shipped(args)
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(results, indent=2), encoding="utf-8")
+        print(f"results: {json_path}")
+        return 0
     if args.from_json:
         results = json.loads(Path(args.from_json).read_text(encoding="utf-8"))
         datasets, _ = load_datasets(args)

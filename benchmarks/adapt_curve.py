@@ -5,7 +5,8 @@ no-ground-truth report follows the true error.
 
 For the starting weights (the run's ``init_from``) and every committed checkpoint of RUN, for each network
 asked: the report of coteach/tasks/flow/adapt.py (photometric error, forward-backward consistent share,
-smoothness) on the run's held-back pairs (``data.hold_back``), and AEPE (KITTI also Fl-all) on the dev
+smoothness) on the run's held-back pairs (``data.hold_back``; a mixture's: of every source holding
+frames back), and AEPE (KITTI also Fl-all) on the dev
 sets with ground truth in $COTEACH_DATA (KITTI 2012, Sintel alley_1 clean and final, Middlebury,
 FlyingChairs). Then, per report figure and dev set, Spearman's rank correlation over the checkpoints
 between the figure's change from the start and AEPE's change (a figure that is better when lower
@@ -21,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from coteach.config import load_config
-from coteach.tasks.flow.adapt import QUALITY_KEYS, held_back_pairs, quality
+from coteach.tasks.flow.adapt import QUALITY_KEYS, held_back_pairs_of, quality
 from coteach.tasks.flow.tools import TOOLS
 
 DEV_SETS = ("kitti2012", "sintel-clean", "sintel-final", "middlebury", "chairs")
@@ -75,8 +76,7 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(2)
     cfg = load_config(str(args.run / "config.yaml"))
-    data = cfg.task_config.data
-    pairs = held_back_pairs(Path(data.root), list(data.sequences or ()), args.report_pairs)
+    pairs = held_back_pairs_of(cfg.task_config.data, args.report_pairs)
     dev = dev_samples()
     start = cfg.run.init_from
     steps = sorted(int(p.name.split("_")[1]) for p in (args.run / "checkpoints").glob("step_*")

@@ -12,6 +12,10 @@ config's data, then profiles ``--steps`` steps with ``torch.profiler`` and split
 - census (target transforms and the fused census distance), occlusion (range map),
 - the optimiser (Adam), and everything else (element-wise losses, smoothness, copies, ...).
 
+It also times what the coordinator does per step before a peer can start: reading and decoding the
+batch's frames (PNG, JPEG or a video's extracted frames), cropping them and drawing the augmentation,
+and prints it as a share of the step (the distributed runtime prefetches it in a thread meanwhile).
+
 The floor is the step's FLOPs (``torch.utils.flop_counter``: convolutions and matrix products,
 forward and backward, counted with oneDNN's convolution backward so that they are the network's own)
 at the one-core GEMM rate measured here (a 2048x2048 float32 matmul).
@@ -131,7 +135,12 @@ def main(argv=None) -> int:
     # the step at the end of the schedule: R < 1 and the self-supervision pass on, when configured
     last = cfg.run.schedule.total_steps - 1
     plan = plan_step(cfg.run.schedule, last)
-    batches = [source.inputs(i) for i in range(args.warmup + args.steps)]
+    batches, data_times = [], []
+    for i in range(args.warmup + args.steps):  # what the coordinator prepares per step (decode, crop, theta)
+        t0 = time.perf_counter()
+        batches.append(source.inputs(i))
+        data_times.append(time.perf_counter() - t0)
+    data_s = sum(data_times[args.warmup:]) / args.steps
     install_scopes()
     original_step = peer.optimizer.step
     peer.optimizer.step = scoped("optimiser", original_step)
@@ -179,6 +188,8 @@ def main(argv=None) -> int:
     print(f"weight gradient as nine matrix products: {matmul_s:.3f} s, oneDNN's: {onednn_s:.3f} s (ratio "
           f"{matmul_s / onednn_s:.2f}x; a run on this CPU ({torch.backends.cpu.get_cpu_capability()}) takes "
           f"{'the matrix products' if MATMUL_BY_DEFAULT else 'oneDNN'})")
+    print(f"data per step (the coordinator's batch: read, decode, crop, augmentation draw; prefetched in a "
+          f"thread while the peers compute): {data_s * 1000:.1f} ms = {data_s / step_s:.2%} of the step")
     print(f"FLOPs {flops / 1e9:.1f} G at GEMM rate {rate:.1f} GFLOP/s -> floor {floor:.3f} s; "
           f"step / floor = {step_s / floor:.2f}x")
     print(json.dumps({"config": args.config, "set": args.set, "batch": cfg.run.batch_size, "size": [h, w],
@@ -187,7 +198,8 @@ def main(argv=None) -> int:
                       "matmul_step_s": round(matmul_s, 4), "matmul_vs_onednn": round(matmul_s / onednn_s, 3),
                       "cpu_capability": torch.backends.cpu.get_cpu_capability(), "gflops": round(flops / 1e9, 2),
                       "gemm_gflops": round(rate, 1), "floor_s": round(floor, 4),
-                      "step_over_floor": round(step_s / floor, 3)}))
+                      "step_over_floor": round(step_s / floor, 3), "data_s": round(data_s, 5),
+                      "data_share": round(data_s / step_s, 5)}))
     return 0
 
 

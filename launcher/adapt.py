@@ -166,14 +166,23 @@ def _report(run_dir: Path, tools, adaptation, task: str, device: str) -> dict[st
         rows.append(row)
         print("coteach adapt: " + ("before (the " + source["weights"] + " weights)" if step == 0 else f"step {step}")
               + ": " + ", ".join(f"{k} {row[k]:.4f}" for k in adaptation.quality_keys), flush=True)
-        report = {"source": source["source"], "held_back_pairs": source["held_back_pairs"],
-                  "report_pairs": len(pairs), "before": _figures(rows[0], adaptation),
-                  "after": _figures(rows[-1], adaptation),
-                  "checkpoint": (str(run_dir / "checkpoints" / f"step_{rows[-1]['step']:08d}" / "manifest.json")
-                                 if rows[-1]["step"] else None),
-                  "checkpoints": rows}
-        atomic_write(run_dir / REPORT, (json.dumps(report, indent=2) + "\n").encode())
-    return report
+        atomic_write(run_dir / REPORT, (json.dumps(_summary(source, pairs, rows, run_dir, adaptation), indent=2)
+                                        + "\n").encode())
+    return _summary(source, pairs, rows, run_dir, adaptation)
+
+
+def _summary(source: dict, pairs: list, rows: list[dict], run_dir: Path, adaptation) -> dict[str, Any]:
+    """The report: ``after`` and ``checkpoint`` are the checkpoint whose held-back ``select_by`` is best
+    (the starting weights when none beats them), ``final`` the last checkpoint's figures."""
+    sign = 1 if adaptation.select_higher else -1
+    best = max(rows, key=lambda r: (sign * r[adaptation.select_by], r["step"]))
+    return {"source": source["source"], "held_back_pairs": source["held_back_pairs"], "report_pairs": len(pairs),
+            "before": _figures(rows[0], adaptation), "after": _figures(best, adaptation),
+            "checkpoint": (str(run_dir / "checkpoints" / f"step_{best['step']:08d}" / "manifest.json")
+                           if best["step"] else None),
+            "step": best["step"], "selected_by": f"{'highest' if sign > 0 else 'lowest'} {adaptation.select_by} "
+                                                f"on the held-back pairs",
+            "final": {"step": rows[-1]["step"], **_figures(rows[-1], adaptation)}, "checkpoints": rows}
 
 
 def _figures(row: dict[str, Any], adaptation) -> dict[str, float]:
@@ -219,9 +228,14 @@ def adapt(args: argparse.Namespace) -> int:
     if args.json:
         atomic_write(args.json, (json.dumps(report, indent=2) + "\n").encode())
     b, a = report["before"], report["after"]
-    print("coteach adapt: on the held-back pairs, before -> after: "
+    chosen = f"step {report['step']}" if report["checkpoint"] else "the starting weights (no checkpoint beat them)"
+    print(f"coteach adapt: on the held-back pairs, before -> {chosen} ({report['selected_by']}): "
           + ", ".join(f"{k} {b[k]:.4f} -> {a[k]:.4f}" for k in adaptation.quality_keys), flush=True)
     if report["checkpoint"]:
-        print(f"coteach adapt: use it with: coteach infer --checkpoint {run_dir} FRAME1 FRAME2 --out {run_dir / 'infer'}"
-              f"   (or a folder of frames, or a video)", flush=True)
+        print(f"coteach adapt: use it with: coteach infer --checkpoint {report['checkpoint']} FRAME1 FRAME2 "
+              f"--out {run_dir / 'infer'}   (or a folder of frames, or a video)", flush=True)
+    else:
+        weights = json.loads((run_dir / SOURCE_FILE).read_text(encoding="utf-8"))["weights"]
+        print(f"coteach adapt: keep using the shipped weights: coteach infer --weights {weights} FRAME1 FRAME2 "
+              f"--out {run_dir / 'infer'}", flush=True)
     return 0

@@ -144,6 +144,8 @@ class Adaptation(Protocol):
     ``plan.describe()``."""
 
     quality_keys: tuple[str, ...]      # the figures :meth:`quality` returns, in report order
+    select_by: str                     # the figure that picks the result among the checkpoints
+    select_higher: bool                # whether a higher ``select_by`` is better
 
     def inspect(self, source: str, patterns: list[str]) -> Any:
         """The checked footage of ``source`` (a DatasetError naming the problem; nothing written)."""

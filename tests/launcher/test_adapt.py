@@ -46,7 +46,8 @@ def test_adapt_on_a_video_trains_on_the_first_90_percent_and_reports(tmp_path, c
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     assert "crop 128x192, batch 2, 3 steps" in p.stdout
     assert "17 training pairs, 1 held back" in p.stdout
-    assert f"coteach infer --checkpoint {run}" in p.stdout.strip().splitlines()[-1]
+    last = p.stdout.strip().splitlines()[-1]
+    assert "coteach infer --checkpoint " + str(run) in last or "coteach infer --weights general" in last, last
 
     # the held-back frames (18, 19 of 0..19) are in no training pair: the task's dataset is the one the
     # coordinator draws every batch from
@@ -70,7 +71,11 @@ def test_adapt_on_a_video_trains_on_the_first_90_percent_and_reports(tmp_path, c
         assert set(figures) == {"photometric", "fb_consistent", "smoothness"}
         assert all(math.isfinite(v) for v in figures.values())
         assert 0 <= figures["fb_consistent"] <= 1
-    assert report["checkpoint"].endswith("step_00000003/manifest.json")
+    best = max(report["checkpoints"], key=lambda c: (c["fb_consistent"], c["step"]))  # the trusted figure
+    assert report["step"] == best["step"] and report["after"] == {k: best[k] for k in report["after"]}
+    assert report["checkpoint"] is None if best["step"] == 0 else \
+        report["checkpoint"].endswith(f"step_{best['step']:08d}/manifest.json")
+    assert report["final"]["step"] == 3
     assert report == json.loads((run / "adapt.json").read_text())
 
 

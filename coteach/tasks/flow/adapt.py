@@ -42,7 +42,7 @@ CPU_CROP = (256, 512)             # about 2.5 s a step per pinned core on a 2-co
 GPU_CROP = (384, 768)
 CPU_BATCH, GPU_BATCH = 2, 4
 MULTIPLE = 64                     # the network's 6 levels
-SECONDS_PER_MEGAPIXEL_STEP = 9.5  # CPU step time per million training pixels (batch x crop), measured here
+SECONDS_PER_MEGAPIXEL_STEP = 8.0  # CPU step time per million training pixels (batch x crop): 2.1 s at 2 x 256x512 on a 2-core AVX2 VM
 MIN_FRAMES = 3
 
 
@@ -285,23 +285,45 @@ def quality(predict: Callable[[np.ndarray, np.ndarray], np.ndarray],
     return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} | {"pairs": len(rows)}
 
 
+def _spread(dataset, limit: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    n = len(dataset)
+    chosen = sorted({int(i) for i in np.linspace(0, n - 1, min(limit, n))}) if n and limit > 0 else []
+    return [(dataset[i].img1, dataset[i].img2) for i in chosen]
+
+
 def held_back_pairs(frames_root: Path, sequences: Sequence[str], limit: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """Up to ``limit`` held-back pairs of the footage under ``frames_root``, evenly spread over all of them."""
     from coteach.data.frames import FrameFolder
 
-    held = FrameFolder(frames_root, hold_back=HOLD_BACK, part="held", sequences=tuple(sequences) or None)
-    n = len(held)
-    chosen = sorted({int(i) for i in np.linspace(0, n - 1, min(limit, n))}) if n else []
-    return [(held[i].img1, held[i].img2) for i in chosen]
+    return _spread(FrameFolder(frames_root, hold_back=HOLD_BACK, part="held", sequences=tuple(sequences) or None),
+                   limit)
+
+
+def held_back_pairs_of(data, limit: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Up to ``limit`` held-back pairs of a run's ``data`` config: its own (kinds frames and video with
+    ``hold_back``) or, for a mixture, of every source that holds frames back, ``limit`` shared among them."""
+    from coteach.tasks.flow.dataset import open_frames
+
+    parts = [s.data for s in data.sources] if data.kind == "mixture" else [data]
+    parts = [d for d in parts if d.hold_back > 0]
+    out: list[tuple[np.ndarray, np.ndarray]] = []
+    for i, part in enumerate(parts):
+        share = limit * (i + 1) // len(parts) - limit * i // len(parts)
+        out += _spread(open_frames(part, part="held"), share)
+    return out
 
 
 QUALITY_KEYS = ("photometric", "fb_consistent", "smoothness")
+#: the figure that picks the result among the checkpoints (the one that followed the true error best,
+#: BENCHMARKS.md "Adapting to real footage"), and whether higher is better
+SELECT_BY, SELECT_HIGHER = "fb_consistent", True
 
 
 class FlowAdaptation:
     """:class:`coteach.tasks.tools.Adaptation` of the flow task: this module's functions."""
 
     quality_keys = QUALITY_KEYS
+    select_by, select_higher = SELECT_BY, SELECT_HIGHER
     inspect = staticmethod(inspect_footage)
     plan = staticmethod(plan_adaptation)
     write_frames = staticmethod(write_frames)

@@ -11,6 +11,14 @@
   set, ``data.sintel_pass``), ``flyingchairs``. ``data.root`` defaults to the dataset's folder under
   ``$COTEACH_DATA`` (or ../shared/data); the readers are coteach/data/readers.py.
 
+- ``mixture``: named ``data.sources``, each a data section of its own (any kind above) with a ``weight``;
+  each sample of a batch is drawn from a source with probability ``weight / sum(weights)`` by the
+  coordinator's per-step rng (one draw of the batch's sources, then the samples; a one-source mixture
+  draws nothing extra, so it reproduces that source's run step for step), and each source's pair, at its
+  own training size, is cropped (scaled to cover when smaller, at most 2x) to the mixture's ``data.crop``,
+  the batch size. The batch carries each sample's source (``source``: uint8 ``[B]``) and the peers report
+  how many samples of each came in a step (``mix_<name>`` in metrics.jsonl).
+
 Real frames are first resized to ``data.resize`` when given (ARFlow's KITTI recipe: 256x832), then, when
 ``data.crop`` is given, scaled to cover the crop (keeping the aspect ratio) and cropped at a random
 position drawn from the coordinator's per-step rng (ARFlow's Sintel recipe: 384x832), so every peer gets
@@ -18,6 +26,7 @@ the same pair. ``data.skip_bad`` skips unreadable samples with a counted warning
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Literal, Optional
 
@@ -31,7 +40,9 @@ from coteach.runtime.config import ConfigError, field_with
 VALIDATION_OFFSET = 10_000_000
 
 DataKind = Literal["synthetic", "frames", "video", "kitti-raw", "kitti2012-mv", "kitti2015-mv", "kitti2012",
-                   "kitti2015", "sintel-raw", "sintel", "flyingchairs"]
+                   "kitti2015", "sintel-raw", "sintel", "flyingchairs", "mixture"]
+SOURCE_NAME = re.compile(r"[a-z][a-z0-9_]{0,31}")
+MAX_UPSCALE = 2.0
 
 
 @dataclass(frozen=True)
@@ -52,7 +63,15 @@ class DataConfig:
                                                               "sequence's frames is never trained on (coteach adapt "
                                                               "reports on them)")
 
+    sources: tuple["MixtureSource", ...] = field_with((), help="kind mixture: the named sources, each "
+                                                                 "{name, weight, data: a data section}")
+
     def validate(self) -> None:
+        if self.kind == "mixture":
+            self._validate_mixture()
+            return
+        if self.sources:
+            raise ConfigError(f"data.sources: only kind mixture has sources (kind is {self.kind!r})")
         if self.hold_back > 0 and self.kind not in ("frames", "video"):
             raise ConfigError(f"data.hold_back: {self.hold_back} applies to kinds frames and video, not "
                               f"{self.kind!r}; set it to 0")
@@ -62,12 +81,50 @@ class DataConfig:
             raise ConfigError("data.root: kind 'video' needs data.root, the video file")
         check_frame_size(self.kind, self.resize, self.crop)
 
+    def _validate_mixture(self) -> None:
+        if not self.sources:
+            raise ConfigError("data.sources: kind mixture needs at least one source "
+                              "({name, weight, data: {kind: ..., ...}})")
+        if self.crop is None or self.resize is not None:
+            raise ConfigError("data.crop: kind mixture needs data.crop [height, width], the batch size every "
+                              "source's pairs are cropped to (and no data.resize: each source has its own)")
+        check_frame_size(self.kind, None, self.crop)
+        names = [s.name for s in self.sources]
+        dupes = sorted({n for n in names if names.count(n) > 1})
+        if dupes:
+            raise ConfigError(f"data.sources: the name {dupes[0]!r} is used twice; give each source its own name")
+        h, w = frame_size(None, self.crop)
+        for source in self.sources:
+            sh, sw = source.data.size
+            if sh * MAX_UPSCALE < h or sw * MAX_UPSCALE < w:
+                raise ConfigError(f"data.sources: {source.name!r} trains at {sh}x{sw}, which cannot meet the batch "
+                                  f"size {h}x{w} (more than {MAX_UPSCALE:g}x upscaled); give it a larger crop or "
+                                  f"size, or lower data.crop")
+
     @property
     def size(self) -> tuple[int, int]:
         """(height, width) of the training pairs."""
         if self.kind == "synthetic":
             return self.synthetic.height, self.synthetic.width
         return frame_size(self.resize, self.crop)
+
+
+@dataclass(frozen=True)
+class MixtureSource:
+    """One named source of a data mixture (``data.kind: mixture``): its own data section and its weight."""
+
+    name: str = field_with("", help="the source's name (metrics.jsonl: mix_<name>)")
+    weight: float = field_with(1.0, help="its share of the samples: weight / the sum of the weights")
+    data: DataConfig = field(default_factory=DataConfig)
+
+    def validate(self) -> None:
+        if not SOURCE_NAME.fullmatch(self.name):
+            raise ConfigError(f"name: {self.name!r} is not a source name (lower-case letters, digits and _, "
+                              f"starting with a letter)")
+        if not self.weight > 0:
+            raise ConfigError(f"{self.name}: weight {self.weight:g} must be above 0 (drop the source instead)")
+        if self.data.kind == "mixture":
+            raise ConfigError(f"{self.name}: a source cannot itself be a mixture")
 
 
 def check_frame_size(kind: str, resize: Optional[tuple[int, ...]], crop: Optional[tuple[int, ...]]) -> None:
@@ -155,14 +212,45 @@ class Concatenated:
 
 
 class TrainingPairs:
-    """Indexable training pairs: ``training_pair(i, rng) -> (img1, img2)`` uint8 ``[H,W,3]``."""
+    """Indexable training pairs: ``training_pair(i, rng) -> (img1, img2)`` uint8 ``[H,W,3]``; a mixture's
+    through :meth:`batch_pairs`."""
 
     def __init__(self, cfg: DataConfig):
         self.cfg = cfg
-        self.frames = None if cfg.kind == "synthetic" else open_frames(cfg)
+        self.sources: list[TrainingPairs] = []
+        if cfg.kind == "mixture":
+            for source in cfg.sources:
+                try:
+                    self.sources.append(TrainingPairs(source.data))
+                except (DatasetError, ConfigError) as exc:
+                    raise type(exc)(f"data.sources {source.name!r}: {exc}") from None
+            weights = np.array([s.weight for s in cfg.sources], dtype=np.float64)
+            self.probabilities = weights / weights.sum()
+            self.frames = None
+        else:
+            self.frames = None if cfg.kind == "synthetic" else open_frames(cfg)
 
     def __len__(self) -> int:
+        if self.sources:
+            return sum(len(s) for s in self.sources)
         return self.cfg.samples if self.frames is None else len(self.frames)
+
+    def batch_pairs(self, indices: list[int], rng: np.random.Generator
+                    ) -> tuple[list[tuple[np.ndarray, np.ndarray]], Optional[np.ndarray]]:
+        """The pairs of ``indices`` and, for a mixture, each one's source (uint8 ``[B]``; module docstring)."""
+        if not self.sources:
+            return [self.training_pair(i, rng) for i in indices], None
+        chosen = (rng.choice(len(self.sources), size=len(indices), p=self.probabilities)
+                  if len(self.sources) > 1 else np.zeros(len(indices), dtype=np.int64))
+        size = self.cfg.size
+        out = []
+        for index, which in zip(indices, chosen):
+            source = self.sources[int(which)]
+            img1, img2 = source.training_pair(int(index) % len(source), rng)
+            if img1.shape[:2] != size:
+                img1, img2 = random_crop(img1, img2, size, rng)
+            out.append((img1, img2))
+        return out, chosen.astype(np.uint8)
 
     def synthetic_sample(self, index: int) -> SyntheticSample:
         """Synthetic pair ``index`` with its GT (kind synthetic only)."""

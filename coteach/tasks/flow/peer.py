@@ -78,8 +78,9 @@ class FlowPeer(TorchPeer):
     """AMFlow + Adam + the co-teaching objective; one step = :meth:`teach` then :meth:`learn`."""
 
     def __init__(self, model_cfg: ModelConfig, loss_cfg: LossConfig, aug_cfg: AugmentConfig,
-                 optim_cfg: OptimConfig, seed: int, device: str = "cpu"):
+                 optim_cfg: OptimConfig, seed: int, device: str = "cpu", sources: tuple[str, ...] = ()):
         super().__init__(device)
+        self.sources = sources  # a data mixture's source names: learn reports mix_<name> per step
         self.copy = HostToDevice(self.device)  # pinned, non-blocking copies of the inputs to a GPU
         torch.manual_seed(seed)
         self.model = AMFlow(model_cfg).to(self.device)
@@ -102,6 +103,8 @@ class FlowPeer(TorchPeer):
         maps = {"occ_fw": to_wire(o12t), "occ_bw": to_wire(o21t)}
         pending: dict[str, Any] = dict(img1=img1, img2=img2, flows_12=flows_12, flows_21=flows_21,
                                        own_fw=o12, own_fw_t=maps["occ_fw"], size=size)
+        if "source" in batch:  # a data mixture: which source each sample came from
+            pending["source"] = np.asarray(batch["source"])
         if "flow_fw" in batch:  # a supervised warm-start stage (loss.supervised_weight > 0)
             pending.update(gt_fw=flow_to_tensor(batch["flow_fw"], self.device, self.copy, "flow_fw"),
                            gt_bw=flow_to_tensor(batch["flow_bw"], self.device, self.copy, "flow_bw"))
@@ -138,6 +141,9 @@ class FlowPeer(TorchPeer):
         loss = loss_ph + self.loss_cfg.smooth_weight * loss_sm
         loss_ss = torch.zeros(())
         extra: dict[str, float] = {}
+        if "source" in p:
+            counts = np.bincount(p["source"], minlength=len(self.sources))
+            extra.update({f"mix_{name}": float(counts[i]) for i, name in enumerate(self.sources)})
         if "gt_fw" in p:
             loss_sup = 0.5 * (supervised_epe(p["flows_12"], p["gt_fw"]) + supervised_epe(p["flows_21"], p["gt_bw"]))
             loss = loss + self.loss_cfg.supervised_weight * loss_sup

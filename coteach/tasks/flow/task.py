@@ -83,8 +83,11 @@ class FlowTask:
             return {"img1": np.stack([s.img1 for s in samples]), "img2": np.stack([s.img2 for s in samples]),
                     "flow_fw": np.stack([s.flow for s in samples]).astype(np.float16),
                     "flow_bw": np.stack([s.flow_backward for s in samples]).astype(np.float16)}
-        pairs = [self.pairs.training_pair(i, rng) for i in indices]
-        return {"img1": np.stack([s[0] for s in pairs]), "img2": np.stack([s[1] for s in pairs])}
+        pairs, sources = self.pairs.batch_pairs(indices, rng)
+        batch = {"img1": np.stack([s[0] for s in pairs]), "img2": np.stack([s[1] for s in pairs])}
+        if sources is not None:
+            batch["source"] = sources
+        return batch
 
     def batch_spec(self, batch_size: int) -> dict[str, ArraySpec]:
         shape = (batch_size, *self.cfg.data.size, 3)
@@ -92,6 +95,8 @@ class FlowTask:
         if self.supervised:
             flow = ArraySpec("float16", (batch_size, *self.cfg.data.size, 2))
             spec.update(flow_fw=flow, flow_bw=flow)
+        if self.cfg.data.kind == "mixture":
+            spec["source"] = ArraySpec("uint8", (batch_size,))
         return spec
 
     @property
@@ -116,4 +121,5 @@ class FlowTask:
 
     # -- peers ---------------------------------------------------------------------------------
     def make_peer(self, rank: int, seed: int, device: str = "cpu") -> FlowPeer:
-        return FlowPeer(self.cfg.model, self.cfg.loss, self.cfg.augment, self.cfg.optim, seed, device)
+        return FlowPeer(self.cfg.model, self.cfg.loss, self.cfg.augment, self.cfg.optim, seed, device,
+                        tuple(s.name for s in self.cfg.data.sources))
