@@ -23,7 +23,18 @@ def list_weights(args: argparse.Namespace) -> int:
         if recipe.get("summary"):
             print(f"  {recipe['summary']}")
         print(f"  made by: {recipe.get('command', '(not recorded)')}")
-        for dataset, figures in (recipe.get("figures") or {}).items():
-            shown = ", ".join(f"{k} {v:.3g}" if isinstance(v, (int, float)) else f"{k} {v}" for k, v in figures.items())
-            print(f"  {dataset}: {shown}")
+        figures = recipe.get("figures") or {}
+        if figures:
+            print("  measured: " + ", ".join(_figure(name, values) for name, values in figures.items()
+                                             if isinstance(values, dict)))
+            if recipe.get("figures_by"):
+                print(f"  (AEPE on the dev pairs, by {recipe['figures_by']})")
     return 0
+
+
+def _figure(dataset: str, values: dict) -> str:
+    """``kitti2012 17.73 (Fl-all 51.9 %)``: a dataset's AEPE, and its Fl-all where measured."""
+    aepe = values.get("aepe")
+    text = f"{dataset} {aepe:.3f}" if isinstance(aepe, (int, float)) else f"{dataset} -"
+    fl = values.get("fl_all")
+    return text + (f" (Fl-all {100 * fl:.1f} %)" if isinstance(fl, (int, float)) else "")

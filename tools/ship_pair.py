@@ -60,7 +60,7 @@ def main(argv=None) -> int:
         mean = scored["weights"][args.name]["mean"]
         recipe["figures"] = {d: {"aepe": round(v["aepe"], 3), **({"fl_all": round(v["fl_all"], 3)}
                                                                    if d.startswith("kitti") else {})}
-                             for d, v in mean.items()}
+                             for d, v in mean.items() if d != "synthetic"}   # the dev pairs with ground truth
         recipe["figures_by"] = scored["command"]
     last = step_dir(args.run, max(r["step"] for r in chosen.values()))
     manifest = Manifest.from_json((last / "manifest.json").read_text(), str(last / "manifest.json"))

@@ -78,7 +78,17 @@ def test_gradients_match_nn_conv2d(dilation, bias, layout):
     ya.backward(g)
     yb.backward(g)
     torch.testing.assert_close(xa.grad, xb.grad, rtol=0, atol=0)  # oneDNN's input gradient
-    torch.testing.assert_close(ours.weight.grad, ref.weight.grad, rtol=1e-4, atol=1e-4)
+    # float32 sums over 2,040 pixels in another order: measured against the float64 gradient, ours is as
+    # close as oneDNN's (an absolute 1e-4 against oneDNN's own float32 result failed on one AMD EPYC VM,
+    # 1.7e-4 on one of 13,824 entries)
+    xd = x.double()
+    wd = ref.weight.detach().double().requires_grad_()
+    nn.functional.conv2d(xd, wd, None, padding=dilation, dilation=dilation).backward(g.double())
+    scale = float(wd.grad.abs().max())
+    err_ours = float((ours.weight.grad.double() - wd.grad).abs().max())
+    err_ref = float((ref.weight.grad.double() - wd.grad).abs().max())
+    assert err_ours <= max(2 * err_ref, 1e-6 * scale), (err_ours, err_ref, scale)
+    torch.testing.assert_close(ours.weight.grad, ref.weight.grad, rtol=1e-3, atol=1e-3)
     assert ours.weight.grad.shape == ref.weight.grad.shape and ours.weight.grad.is_contiguous()
     if bias:
         torch.testing.assert_close(ours.bias.grad, ref.bias.grad, rtol=1e-4, atol=1e-4)

@@ -165,3 +165,11 @@ def test_adapt_from_unknown_weights_is_one_line(tmp_path, clip):
     p = coteach("adapt", str(clip), "--out", str(tmp_path / "run"), "--weights", "nosuch", "--steps", "1", *FAST)
     _one_line_error(p, "unknown weights 'nosuch'", "general")
     assert not (tmp_path / "run").exists()
+
+
+def test_a_budget_in_minutes_plans_the_steps_and_ends_with_the_report(tmp_path, clip):
+    run = tmp_path / "run"
+    p = coteach("adapt", str(clip), "--out", str(run), "--minutes", "0.05", *FAST)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    assert "crop 128x192, batch 2, 6 steps" in p.stdout           # 3 s at the estimated 0.39 s a step
+    assert json.loads((run / "adapt.json").read_text())["checkpoints"][0]["step"] == 0

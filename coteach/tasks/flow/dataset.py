@@ -43,6 +43,7 @@ DataKind = Literal["synthetic", "frames", "video", "kitti-raw", "kitti2012-mv", 
                    "kitti2015", "sintel-raw", "sintel", "flyingchairs", "mixture"]
 SOURCE_NAME = re.compile(r"[a-z][a-z0-9_]{0,31}")
 MAX_UPSCALE = 2.0
+MAX_SOURCES = 16
 
 
 @dataclass(frozen=True)
@@ -89,6 +90,9 @@ class DataConfig:
             raise ConfigError("data.crop: kind mixture needs data.crop [height, width], the batch size every "
                               "source's pairs are cropped to (and no data.resize: each source has its own)")
         check_frame_size(self.kind, None, self.crop)
+        if len(self.sources) > MAX_SOURCES:
+            raise ConfigError(f"data.sources: {len(self.sources)} sources, at most {MAX_SOURCES} (each is a "
+                              f"scalar of every step's record); merge some")
         names = [s.name for s in self.sources]
         dupes = sorted({n for n in names if names.count(n) > 1})
         if dupes:
