@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 TORCH   := torch==2.13.0
 
-.PHONY: demo test bench clean
+.PHONY: demo test test-slow test-all bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -20,7 +20,14 @@ demo: $(STAMP)
 	# then the default weights shipped with coteach on a real pair (synthetic if ../shared/data is absent)
 	$(BIN)/coteach infer --example --out runs/demo-flow
 
+# two tiers: `make test` (a few minutes: every test but those marked slow) and the slow integration tier
 test: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow" --durations=5 tests
+
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -q -m slow --durations=10 tests
+
+test-all: $(STAMP)
 	$(BIN)/python -m pytest -q tests
 
 bench: $(STAMP)

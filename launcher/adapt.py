@@ -4,8 +4,8 @@
     coteach adapt ../shared/data/unlabelled --sequences 'kitti_*' --out runs/kitti --minutes 20
     coteach adapt --resume runs/my-clip                       # continue where it stopped, then report
 
-The task's adaptation (coteach/tasks/tools.py, :class:`~coteach.tasks.tools.Adaptation`; flow's in
-coteach/tasks/flow/adapt.py) checks SOURCE before anything is written, chooses the crop, batch and
+The task's adaptation (coteach/tasks/tools.py, :class:`~coteach.tasks.tools.Adaptation`; the flow task has one)
+checks SOURCE before anything is written, chooses the crop, batch and
 schedule for the device and the budget (``--steps N`` or ``--minutes M``) and writes the run's config:
 two peers from the shipped weights ``--weights NAME`` (default the task's general ones), the last 10 %
 of every sequence held back. Training is ``coteach launch``'s (the same console, ``--no-live``, run
@@ -22,12 +22,11 @@ import os
 import shutil
 import signal
 import threading
-import time
 from pathlib import Path
 from typing import Any, Optional
 
 from coteach.config import config_from_mapping, load_config
-from coteach.runtime.checkpoint import atomic_write
+from coteach.runtime.checkpoint import atomic_write, committed_step
 from coteach.runtime.config import read_yaml
 from coteach.runtime.run_dir import RunDirError, create_run_dir, open_run_dir
 from coteach.tasks.default_weights import shipped_folder
@@ -126,13 +125,17 @@ class _Deadline:
 
     def __init__(self, minutes: Optional[float]):
         self.timer = None
+        self.fired = False
         if minutes and threading.current_thread() is threading.main_thread():
-            self.timer = threading.Timer(minutes * 60, lambda: os.kill(os.getpid(), signal.SIGINT))
+            self.timer = threading.Timer(minutes * 60, self._fire)
             self.timer.daemon = True
+
+    def _fire(self) -> None:
+        self.fired = True
+        os.kill(os.getpid(), signal.SIGINT)
 
     def __enter__(self) -> "_Deadline":
         if self.timer is not None:
-            self.start = time.monotonic()
             self.timer.start()
         return self
 
@@ -209,20 +212,15 @@ def adapt(args: argparse.Namespace) -> int:
         info, cfg_path = open_run_dir(run_dir)
         minutes = args.minutes
     cfg = load_config(str(cfg_path))
-    done = 0
-    latest = run_dir / "checkpoints" / "latest.json"
-    if latest.is_file():
-        done = int(json.loads(latest.read_text(encoding="utf-8")).get("step", 0))
+    done = committed_step(run_dir) or 0
     if done < cfg.run.schedule.total_steps:
         launch_args = argparse.Namespace(steps=None, no_live=args.no_live, tensorboard=args.tensorboard,
                                          config=str(cfg_path), insecure=False)
         built = cfg.entry.build(cfg.task_config, cfg.run)
-        with _Deadline(minutes if not args.resume else None):
+        with _Deadline(minutes if not args.resume else None) as deadline:
             status = train_run(launch_args, cfg, built, run_dir, info, done > 0, None,
                                f"coteach adapt --resume {run_dir}")
-        if status not in (0, 130):
-            return status
-        if status == 130 and not minutes:
+        if status != 0 and not (status == 130 and deadline.fired):  # Ctrl-C: stop here, --resume continues
             return status
     report = _report(run_dir, tools, adaptation, task, args.device if not args.resume else cfg.run.runtime.device)
     if args.json:

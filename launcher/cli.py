@@ -89,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     _module_command(sub, "adapt", adapt_module, "adapt",
                     help="fine-tune shipped weights on your own video or frames (co-teaching, no labels)",
                     description="Adapt shipped weights to footage: a video, a folder of frames or of sequences. "
-                                "Two co-teaching peers, the last 10 %% of every sequence held back and "
+                                "Two co-teaching peers, the last 10 % of every sequence held back and "
                                 "reported on without ground truth, before and at every checkpoint.")
 
     _module_command(sub, "weights", weights_module, "list_weights",

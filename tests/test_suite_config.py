@@ -27,3 +27,17 @@ def test_a_stuck_test_fails_after_its_timeout(tmp_path):
                           "def test_stuck():\n    time.sleep(60)\n")
     assert p.returncode == 1, p.stdout + p.stderr
     assert "Timeout" in p.stdout and "1 failed" in p.stdout, p.stdout
+
+
+def test_the_fast_tier_leaves_out_the_slow_tests_and_the_slow_tier_runs_them(tmp_path):
+    source = ("import pytest\n\ndef test_quick():\n    pass\n\n@pytest.mark.slow\ndef test_long():\n    pass\n")
+    (tmp_path / "test_sample.py").write_text(source)
+    for marker, summary in (("not slow", "1 passed, 1 deselected"), ("slow", "1 passed, 1 deselected")):
+        p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-m", marker, "-c", str(ROOT / "pyproject.toml"),
+                            "--rootdir", str(tmp_path), "-p", "no:cacheprovider", "-W", "error::pytest.PytestUnknownMarkWarning",
+                            str(tmp_path / "test_sample.py")], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+        assert p.returncode == 0 and summary in p.stdout, p.stdout + p.stderr
+    makefile = (ROOT / "Makefile").read_text()
+    assert '-m "not slow"' in makefile.split("\ntest:")[1].split("\n\n")[0]
+    ci = [line.split("#")[0].strip() for line in (ROOT / ".ci" / "run").read_text().splitlines()]
+    assert "make test" in ci and "make test-slow" in ci

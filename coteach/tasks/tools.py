@@ -139,7 +139,7 @@ class TaskTools(Protocol):
 
 
 class Adaptation(Protocol):
-    """What ``coteach adapt`` asks of a task (flow's: coteach/tasks/flow/adapt.py, which documents each step).
+    """What ``coteach adapt`` asks of a task (the flow task's documents each step in its own module).
     ``footage`` and ``plan`` are the task's own objects; the launcher passes them back and prints
     ``plan.describe()``."""
 

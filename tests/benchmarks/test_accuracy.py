@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -18,6 +20,7 @@ TINY = ["data.synthetic.height=32", "data.synthetic.width=32", "model.channels=[
         "model.decoder_channels=[16,16,8,8,8]", "batch_size=1"]
 
 
+@pytest.mark.slow
 def test_miniature_accuracy_study_produces_every_row(tmp_path):
     sets = [a for s in TINY for a in ("--set", s)]
     out = tmp_path / "acc"

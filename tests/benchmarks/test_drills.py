@@ -12,6 +12,7 @@ ROOT = Path(__file__).resolve().parents[2]
 KEYS = {"fault", "when", "transport", "topology", "detected_s", "bound_s", "survived", "trace_equal", "orphans"}
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_two_cells_of_the_fault_matrix(tmp_path):
     cells = "kill/ckpt_step/tcp/pair,coordinator/before_ckpt/ipc/pair"

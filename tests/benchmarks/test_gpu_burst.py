@@ -53,6 +53,7 @@ TINY = ["batch_size=1", "schedule.epoch_size=4", "runtime.checkpoint_every=4",
         "stages.large.data.synthetic.background_motion=20", "stages.large.data.synthetic.max_translation=8"]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_the_burst_runs_at_a_tiny_size_on_the_cpu(tmp_path):
     out, export = tmp_path / "burst", tmp_path / "export"

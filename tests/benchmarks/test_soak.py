@@ -7,9 +7,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
+@pytest.mark.slow
 def test_short_soak_finishes_with_the_clean_trace():
     done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "soak.py"), "--seconds", "3"],
                           capture_output=True, text=True, timeout=400, cwd=ROOT)

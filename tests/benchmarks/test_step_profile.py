@@ -7,12 +7,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 TINY = ["data.synthetic.height=32", "data.synthetic.width=32", "model.channels=[8,16]",
         "model.decoder_channels=[16,16,8,8,8]", "batch_size=1", "model.context=false"]
 
 
+@pytest.mark.slow
 def test_step_profile_in_miniature_prints_every_part_and_the_floor():
     sets = [a for s in TINY for a in ("--set", s)]
     p = subprocess.run([sys.executable, "benchmarks/step_profile.py", "--config", "configs/accuracy.yaml",

@@ -404,6 +404,7 @@ def _state(pid: int) -> str:
 STEPS = 12
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(420)
 def test_a_coordinator_and_two_workers_started_by_the_entrypoint_survive_a_fault(tmp_path, keys):
     """CURVE keys from flat secrets, ranks from locks, the toy config by name; peer 1's teaching maps

@@ -27,6 +27,7 @@ def _serve(proc) -> None:
         pass
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("peers, topology", [(2, "pair"), (3, "ring")])
 def test_flow_distributed_equals_local_for_30_steps(tmp_path, peers, topology):
     cfg = tiny_flow_config(peers=peers, topology=topology, kind="distributed")
@@ -91,6 +92,7 @@ def test_every_peer_receives_byte_identical_batches_and_theta(tmp_path):
     assert len(set(seen[0])) == 8  # and every step's inputs differ
 
 
+@pytest.mark.slow
 def test_a_stop_during_checkpoint_acks_over_tcp_restarts_and_replays_the_flow_trace(tmp_path):
     """benchmarks/drills.py's flow cell ``stop/ckpt_ack/tcp/pair``, with a checkpoint before it: peer 1 is
     SIGSTOPped on the CKPT of step 6 (peer 0 has written its file; step 6 is never committed). The

@@ -51,6 +51,7 @@ def _photometric(peer, img1, img2) -> float:
 
 
 # ~2-3 min on an idle core; the suite with both cores busy (issue 14) took it past the default 300 s.
+@pytest.mark.slow
 @pytest.mark.timeout(1200)
 def test_short_unsupervised_run_learns_flow(tmp_path):
     torch.set_num_threads(1)

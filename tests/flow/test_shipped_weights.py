@@ -94,6 +94,7 @@ def test_a_pair_folder_gives_each_network_by_peer(tmp_path, monkeypatch):
         read_networks(pair)
 
 
+@pytest.mark.slow
 def test_the_commands_take_weights_by_name(tmp_path):
     img = tmp_path / "a.png"
     import cv2

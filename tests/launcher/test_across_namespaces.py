@@ -30,6 +30,7 @@ def reference(tmp_path_factory):
     return trace(run_dir)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("drill", [None, "nan:1:12"])
 @pytest.mark.timeout(900)
 def test_torchrun_gang_over_two_namespaces_with_curve_equals_coteach_launch(tmp_path, reference, drill):
@@ -81,6 +82,7 @@ def _worker(procs: Procs, net: Hosts, name: str, rank: int, keys: Path, tmp_path
 
 # restarts=1 once aborted the coordinator in libzmq when the cut peer came back (the ZMTP PINGs queued
 # behind its heartbeats; coteach/runtime/sockets.py, tests/runtime/test_zmtp_abort.py): fixed, no xfail
+@pytest.mark.slow
 @pytest.mark.parametrize("restarts", [0, 1])
 @pytest.mark.timeout(900)
 def test_a_link_taken_down_mid_run_is_detected_within_the_heartbeat_bound(tmp_path, reference, restarts):

@@ -40,6 +40,7 @@ def clip(tmp_path_factory) -> Path:
     return write_clip(tmp_path_factory.mktemp("clip") / "clip.mp4", 20)
 
 
+@pytest.mark.slow
 def test_adapt_on_a_video_trains_on_the_first_90_percent_and_reports(tmp_path, clip):
     run = tmp_path / "run"
     p = coteach("adapt", str(clip), "--out", str(run), "--steps", "3", "--json", str(tmp_path / "r.json"), *FAST)
@@ -79,6 +80,7 @@ def test_adapt_on_a_video_trains_on_the_first_90_percent_and_reports(tmp_path, c
     assert report == json.loads((run / "adapt.json").read_text())
 
 
+@pytest.mark.slow
 def test_resume_after_ctrl_c_continues_the_same_trace(tmp_path, clip):
     straight = coteach("adapt", str(clip), "--out", str(tmp_path / "a"), "--steps", "8", *FAST)
     assert straight.returncode == 0, straight.stderr[-3000:]
@@ -122,6 +124,7 @@ def _frames(folder: Path, sizes) -> Path:
 
 @pytest.mark.parametrize("case", ["undecodable", "two frames", "mixed sizes", "zero steps", "zero minutes",
                                   "missing", "not empty"])
+@pytest.mark.slow
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, clip, case):
     run = tmp_path / "run"
     args: list[str] = []

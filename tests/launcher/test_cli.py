@@ -49,6 +49,7 @@ def test_local_launch_writes_the_run_folder(tmp_path):
     (["--config", "configs/demo.yaml", "--set", "runtime.faults=[explode:0:1]"], "runtime.faults"),
     (["--resume", "/nonexistent/run"], "not a coteach run folder"),
 ])
+@pytest.mark.slow
 def test_errors_are_one_line_with_status_2(tmp_path, args, message):
     p = coteach("launch", "--run-dir", str(tmp_path / "r"), *args)
     assert p.returncode == 2, p.stderr
@@ -64,6 +65,7 @@ def test_bad_yaml_file(tmp_path):
     assert p.returncode == 2 and "not valid YAML" in p.stderr and "Traceback" not in p.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sub", ["launch", "worker", "coordinator", "keys"])
 def test_help(sub):
     p = coteach(sub, "--help", timeout=60)
@@ -137,6 +139,7 @@ def test_resume_refuses_overrides_that_change_the_computation(stopped_run, comma
     assert {p: p.read_bytes() for p in sorted(stopped_run.rglob("*")) if p.is_file()} == files  # untouched
 
 
+@pytest.mark.slow
 def test_resume_accepts_placement_overrides_and_continues_exactly(tmp_path):
     """Stopped after 4 steps, resumed in the other runtime over tcp with other timings, drills and
     checkpoint interval: the trace and the networks equal those of an uninterrupted run."""
@@ -164,6 +167,7 @@ def test_resume_accepts_placement_overrides_and_continues_exactly(tmp_path):
         assert torch.equal(wa["weight"], wb["weight"]), rank
 
 
+@pytest.mark.slow
 def test_resume_of_a_run_whose_config_no_longer_has_its_hash_says_why(tmp_path):
     import hashlib
 

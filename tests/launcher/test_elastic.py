@@ -152,6 +152,7 @@ def _torchrun(procs: Procs, name: str, run_dir: Path, *extra: str, restarts: int
                        "--run-dir", str(run_dir), "--steps", str(STEPS), "--no-live", *FAST, *extra])
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_torchrun_gang_equals_coteach_launch(tmp_path, reference):
     procs = Procs(tmp_path / "logs")
@@ -171,6 +172,7 @@ def test_torchrun_gang_equals_coteach_launch(tmp_path, reference):
     ("kill:1:12", "exitcode: -9"),  # the process dies: torchrun sees it and ends the gang
     ("nan:1:12", "peer 1 failed at step 12: sent teaching map"),  # only the coordinator can tell
 ])
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_torchrun_restarts_the_gang_after_a_fault_and_the_trace_is_the_fault_free_one(tmp_path, reference,
                                                                                        drill, detected):
@@ -224,6 +226,7 @@ def test_the_error_file_is_what_torchrun_reads_as_the_root_cause(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["error.json"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("group_rank", [0, 1])
 @pytest.mark.timeout(300)
 def test_a_peer_stopped_unfinished_leaves_the_end_to_torchrun_on_the_coordinators_node(tmp_path, group_rank):
@@ -293,6 +296,7 @@ def test_a_gang_peer_stopped_before_the_run_finished_fails(tmp_path, reason, sta
         ctx.term()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_ctrl_c_checkpoints_and_resume_continues_to_the_fault_free_trace(tmp_path, reference):
     """Ctrl-C on torchrun's terminal (SIGINT to its process group): the coordinator finishes the step,

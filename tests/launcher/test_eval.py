@@ -85,6 +85,7 @@ def test_eval_help():
     assert p.returncode == 0 and "--dataset" in p.stdout
 
 
+@pytest.mark.slow
 def test_eval_recipe_scores_every_method_on_every_dataset(tmp_path):
     from coteach.tasks.flow.dataset import validation_samples
     from coteach.tasks.flow.trained import run_config

@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from coteach.runtime.checkpoint import read_latest
 from coteach.runtime.sockets import free_tcp_port
 from tests.launcher.procs import FAST, assert_none_left
@@ -45,6 +47,7 @@ def test_launch_shows_the_live_view_and_ends_cleanly(tmp_path):
     assert "step 1/3" not in text  # no plain lines on a terminal
 
 
+@pytest.mark.slow
 def test_ctrl_c_under_the_live_view_and_a_monitor_over_telemetry(tmp_path):
     run = tmp_path / "run"
     port = free_tcp_port()

@@ -49,6 +49,7 @@ def _finish(procs: Procs, names: list[str]) -> None:
         assert procs.wait(name, timeout=30) == 0, procs.log(name)[-3000:]
 
 
+@pytest.mark.slow
 def test_coordinator_and_workers_over_tcp_equal_the_ipc_launch(tmp_path, reference):
     procs = Procs(tmp_path / "logs")
     try:

@@ -57,6 +57,7 @@ def wait_exit(procs, name, timeout=120):
     return procs.wait(name, timeout=timeout)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("curve", [False, True], ids=["plain", "curve"])
 def test_a_lost_worker_is_readmitted_after_the_restart(tmp_path, reference, curve):
     """Worker 1's host freezes (SIGSTOP) at step 7; its supervisor (this test) starts a new worker 1 at
@@ -99,6 +100,7 @@ def test_a_lost_worker_is_readmitted_after_the_restart(tmp_path, reference, curv
     assert_none_left(str(tmp_path))
 
 
+@pytest.mark.slow
 def test_workers_whose_coordinator_dies_exit_3_and_leave_nothing(tmp_path):
     procs = Procs(tmp_path / "logs")
     try:
@@ -118,6 +120,7 @@ def test_workers_whose_coordinator_dies_exit_3_and_leave_nothing(tmp_path):
     assert_none_left(str(tmp_path))
 
 
+@pytest.mark.slow
 def test_join_timeout_fails_the_run_and_stops_the_worker_that_joined(tmp_path):
     procs = Procs(tmp_path / "logs")
     try:
@@ -137,6 +140,7 @@ def test_join_timeout_fails_the_run_and_stops_the_worker_that_joined(tmp_path):
     assert_none_left(str(tmp_path))
 
 
+@pytest.mark.slow
 def test_a_surplus_worker_is_refused_and_the_run_is_unharmed(tmp_path, reference):
     procs = Procs(tmp_path / "logs")
     try:
@@ -323,6 +327,7 @@ def test_a_worker_that_fails_on_its_own_reports_it_and_exits_1(tmp_path):
     ("CKPT", "../outside.pt"), ("CKPT", "checkpoints/../../outside.pt"), ("RESTORE", "/etc/passwd"),
     ("CKPT", "link/peer0.pt"),
 ])
+@pytest.mark.slow
 def test_a_worker_refuses_checkpoint_paths_outside_its_run_folder(tmp_path, kind, path):
     host = tmp_path / "host"
     host.mkdir()

@@ -71,6 +71,7 @@ def test_stage_override_errors(tmp_path, override, message):
         load_stages(str(_recipe(tmp_path, tmp_path)), [override])
 
 
+@pytest.mark.slow
 def test_staged_launch_runs_both_stages_and_resume_reproduces_it(tmp_path):
     frames = _frames(tmp_path / "frames")
     path = _recipe(tmp_path, frames)

@@ -5,6 +5,8 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
+
 import msgpack
 import numpy as np
 import zmq
@@ -52,6 +54,7 @@ class Rogue(Recorder):
         ctx.term()
 
 
+@pytest.mark.slow
 def test_coordinator_rejects_garbage_from_members_and_strangers(tmp_path):
     clean = toy_config()
     run_distributed(clean, tmp_path / "clean", steps=12)

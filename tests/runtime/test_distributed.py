@@ -114,6 +114,7 @@ def assert_gone(pids, timeout=10.0):
         pytest.fail(f"peer processes still there after {timeout} s: {left}")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("peers, topology", [(2, "pair"), (3, "ring"), (3, "mean")])
 def test_distributed_equals_local_bitwise(tmp_path, peers, topology):
     cfg = toy_config(peers=peers, topology=topology)
@@ -136,6 +137,7 @@ def test_each_peer_is_pinned_to_exactly_one_core(tmp_path):
         assert len(set().union(*rec.affinity.values())) == 2, "the two peers share a core"
 
 
+@pytest.mark.slow
 def test_resume_equals_straight_run(tmp_path):
     cfg = toy_config()
     run_distributed(cfg, tmp_path / "straight", steps=30)
@@ -170,6 +172,7 @@ def clean_with_sleep(tmp_path_factory):
     return run_local(toy_config(sleep=0.03, checkpoint_every=5), tmp_path_factory.mktemp("clean") / "run")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["kill", "stop", "hang"])
 def test_fault_is_detected_in_bound_and_restart_reproduces_the_trace(tmp_path, kind, clean_with_sleep):
     faulty = toy_config(sleep=0.03, checkpoint_every=5, max_restarts=1, faults=[f"{kind}:1:12"])
@@ -234,6 +237,7 @@ def test_launcher_killed_takes_its_peers_with_it(tmp_path):
             proc.kill()
 
 
+@pytest.mark.slow
 def test_ctrl_c_checkpoints_stops_every_peer_and_resumes_as_an_uninterrupted_run(tmp_path):
     run_dir = tmp_path / "sigint"
     cmd = [sys.executable, "-m", "launcher.cli", "launch", "--config", str(ROOT / "configs" / "toy.yaml"),

@@ -43,6 +43,7 @@ def _events(rec, prefix):
     return [e for _, e in rec.events if e.startswith(prefix)]
 
 
+@pytest.mark.slow
 def test_a_restart_before_any_checkpoint_starts_over_from_step_0(tmp_path, clean):
     result, rec = _faulty(tmp_path, ["kill:1:3"], 1, checkpoint_every=10)
     assert result.steps_done == 30
@@ -52,6 +53,7 @@ def test_a_restart_before_any_checkpoint_starts_over_from_step_0(tmp_path, clean
     assert_gone([p["pid"] for p in rec.peers])
 
 
+@pytest.mark.slow
 def test_a_fault_while_checkpointing_falls_back_to_the_previous_checkpoint(tmp_path, clean):
     """Peer 1 dies between CKPT of step 10 and its ACK: step 10 is never committed, step 5 is used."""
     result, rec = _faulty(tmp_path, ["kill:1:10@ckpt"], 1)
@@ -63,6 +65,7 @@ def test_a_fault_while_checkpointing_falls_back_to_the_previous_checkpoint(tmp_p
     assert read_latest(tmp_path / "run").step == 30
 
 
+@pytest.mark.slow
 def test_a_peer_that_never_acks_a_checkpoint_is_faulted_within_the_checkpoint_timeout(tmp_path, clean):
     """Peer 1 hangs on the CKPT of step 10 (a busy loop: its heartbeats go on, so only the ACK wait can
     catch it): faulted after runtime.checkpoint_timeout_s, step 10 never committed, step 5 restored."""
@@ -102,6 +105,7 @@ def test_the_checkpoint_timeout_is_a_validated_placement_setting(tmp_path):
     assert computation_changes(toy_config(), toy_config(checkpoint_timeout_s=5.0)) == []
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["kill", "raise"])
 def test_a_fault_while_restoring_leaves_the_checkpoint_usable(tmp_path, clean, kind):
     """Peer 0 dies at step 12; while the restart restores step 10, peer 1 fails too; the second restart
@@ -122,6 +126,7 @@ class Crash(BaseException):
     """The coordinator's process dies here (nothing below it runs, like a SIGKILL)."""
 
 
+@pytest.mark.slow
 def test_a_crash_after_the_peer_files_before_the_manifest_resumes_from_the_previous_checkpoint(
         tmp_path, clean, monkeypatch):
     real_commit = coordinator_module.commit_manifest
@@ -147,6 +152,7 @@ def test_a_crash_after_the_peer_files_before_the_manifest_resumes_from_the_previ
     assert (folder / "manifest.json").is_file()  # step 10 is committed by the resumed run
 
 
+@pytest.mark.slow
 def test_slow_but_live_peers_are_not_faulted(tmp_path):
     """Every step takes 0.3 s, 3x the deadline floor: the deadline follows the median step (30 x 0.3 s: a
     peer starved of CPU for seconds on a loaded machine is still live), no fault."""
@@ -160,6 +166,7 @@ def test_slow_but_live_peers_are_not_faulted(tmp_path):
     assert losses(recs) == losses(run_local(cfg, tmp_path / "local"))
 
 
+@pytest.mark.slow
 def test_a_member_over_max_bad_messages_is_a_fault(tmp_path, clean):
     """The garbage drill sends about ten invalid messages; with max_bad_messages=3 that is a fault."""
     cfg = toy_config(faults=["garbage:1:5"], max_bad_messages=3, max_restarts=0)
@@ -210,6 +217,7 @@ def test_the_local_runtime_refuses_a_checkpoint_of_other_peers(tmp_path):
     ({"topology": "mean"}, "has topology 'mean', this run 'pair'"),
     ({"config_hash": "0123456789abcdef"}, "has config hash '0123456789abcdef'"),
 ])
+@pytest.mark.slow
 def test_the_coordinator_refuses_a_checkpoint_of_another_run(tmp_path, change, message):
     cfg = toy_config()
     run_distributed(cfg, tmp_path / "run", steps=3)

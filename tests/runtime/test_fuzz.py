@@ -209,6 +209,7 @@ def clean_losses(tmp_path_factory):
 @settings(max_examples=2, deadline=None, derandomize=True, database=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                  HealthCheck.function_scoped_fixture])
+@pytest.mark.slow
 @given(st.lists(messages(), min_size=20, max_size=40))
 def test_a_live_coordinator_fed_hostile_messages_finishes_with_the_clean_trace(clean_losses, batch):
     with tempfile.TemporaryDirectory() as tmp:

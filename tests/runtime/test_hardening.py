@@ -63,6 +63,7 @@ def _attacked_run(tmp_path, clean_trace, attack) -> str:
         assert_none_left(str(tmp_path))
 
 
+@pytest.mark.slow
 def test_a_map_with_dims_numpy_cannot_multiply_does_not_kill_the_coordinator(tmp_path, clean_trace):
     with pytest.raises(protocol.ProtocolError, match="shape"):
         protocol.decode(huge_dim_maps())
@@ -73,6 +74,7 @@ def test_a_map_with_dims_numpy_cannot_multiply_does_not_kill_the_coordinator(tmp
     _attacked_run(tmp_path, clean_trace, attack)
 
 
+@pytest.mark.slow
 def test_a_stranger_flooding_hellos_without_reading_neither_hangs_nor_aborts_the_run(tmp_path, clean_trace):
     """1,000,000 HELLOs of another protocol version from a DEALER that never reads (RCVHWM 1, a small
     RCVBUF), then a disconnect while the run goes on (once during the join, once during the steps)."""
@@ -188,6 +190,7 @@ def test_a_non_loopback_bind_without_curve_is_refused_unless_insecure(tmp_path):
 # Joining and durability
 
 
+@pytest.mark.slow
 def test_an_early_remote_peer_waits_out_a_slow_join(tmp_path):
     """Peer 0 joins, then peer 1 comes only after peer 0's idle limit (2 x max(heartbeat timeout, step
     deadline floor) = 4 s): the coordinator's PINGs during the join keep peer 0 waiting."""
@@ -253,6 +256,7 @@ def test_a_torn_metrics_line_is_resumed(tmp_path):
     assert losses(read_metrics(metrics)) == losses(read_metrics(tmp_path / "straight" / "metrics.jsonl"))
 
 
+@pytest.mark.slow
 def test_resuming_a_finished_run_never_rewrites_its_committed_files(tmp_path):
     cfg = toy_config(epochs=2)
     run_distributed(cfg, tmp_path / "run")

@@ -284,6 +284,7 @@ def _joined(log: str) -> dict[int, int]:
     return {int(r): int(pid) for r, pid in re.findall(r"peer (\d+) joined \(pid (\d+)", log)}
 
 
+@pytest.mark.slow
 def test_unknown_key_is_refused_and_allowed_peers_finish_the_run(tmp_path):
     keys = generate_keys(tmp_path / "keys", 2)
     # an intruder knows the coordinator's public key but holds a key of its own, not allow-listed
@@ -316,6 +317,7 @@ def test_unknown_key_is_refused_and_allowed_peers_finish_the_run(tmp_path):
     assert_none_left(str(tmp_path))
 
 
+@pytest.mark.slow
 def test_rank_comes_from_the_key_not_from_the_request(tmp_path):
     keys = generate_keys(tmp_path / "keys", 2)
     # each worker host got the other's key under its requested rank's file name: it asks for

@@ -43,6 +43,7 @@ def _scalars(records):
     return [(r["step"], r["peer"], *(r[k] for k in SCALARS)) for r in records]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("peers, topology, ss", [(2, "pair", False), (3, "ring", False), (2, "pair", True)])
 def test_stereo_distributed_equals_local_for_20_steps(tmp_path, peers, topology, ss):
     cfg = tiny_stereo_config(peers=peers, topology=topology, kind="distributed", **(SELF_SUPERVISED if ss else {}))
@@ -120,6 +121,7 @@ def _epe(model, pairs) -> float:
                           for s in pairs]))
 
 
+@pytest.mark.slow
 def test_a_short_co_teaching_run_lowers_held_out_epe_well_below_zero_disparity(tmp_path):
     """Two co-teaching AMStereos (4 levels, 64x128 pairs up to 16 px, batch 4) for 20 steps: on 8
     held-out synthetic pairs both reach an EPE at least 30 % below zero disparity's and 30 % below
