@@ -21,6 +21,7 @@ from coteach.runtime.events import RunEvent
 from coteach.runtime.local import LocalRuntime, RunObserver, RunResult
 from coteach.runtime.run_dir import RunInfo, create_run_dir, default_run_dir, open_run_dir
 from coteach.runtime.schedule import StepPlan
+from coteach.runtime.warm_start import check_source
 from coteach.tasks import scalars_of
 
 
@@ -160,6 +161,8 @@ def open_run_with_telemetry(args: argparse.Namespace):
     no run folder behind."""
     cfg, run_dir, resume = check_run(args)
     task = cfg.entry.build(cfg.task_config, cfg.run)
+    if not resume:
+        check_source(task, cfg.run.init_from)
     telemetry = None
     if cfg.run.runtime.telemetry_bind:
         from launcher.telemetry import TelemetryPublisher

@@ -23,6 +23,7 @@ from coteach.config import is_staged, load_config, load_stages
 from coteach.data.base import DatasetError
 from coteach.runtime.checkpoint import CheckpointError, atomic_write, read_latest
 from coteach.runtime.run_dir import RunDirError, create_run_dir, default_run_dir, open_run_dir
+from coteach.runtime.warm_start import check_source
 from launcher.launch import command_line_overrides, launch, resume_config, train_run
 
 STAGES_FILE = "stages.json"
@@ -76,8 +77,9 @@ def _plan(args: argparse.Namespace) -> tuple[Path, list[tuple[str, Path]], dict[
     for stage in planned:  # every dataset opens (or fails with its message) before any folder exists
         try:
             tasks[stage.name] = stage.config.entry.build(stage.config.task_config, stage.config.run)
-        except DatasetError as exc:
-            raise DatasetError(f"stage {stage.name!r}: {exc}") from None
+            check_source(tasks[stage.name], stage.config.run.init_from)
+        except (DatasetError, CheckpointError) as exc:
+            raise type(exc)(f"stage {stage.name!r}: {exc}") from None
     top.mkdir(parents=True, exist_ok=True)
     for stage in planned:
         create_run_dir(top / stage.folder, stage.config.yaml_text(), stage.config.task, stage.config.config_hash())

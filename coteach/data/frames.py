@@ -24,13 +24,13 @@ import math
 from pathlib import Path
 from typing import Iterator, Literal
 
-Part = Literal["train", "held"]
-
 import cv2
 import numpy as np
 
 from coteach.data.base import DatasetError, FlowDataset, FlowSample, Layout, list_images, require_dir
 from coteach.data.formats import read_image, to_rgb_uint8, write_image
+
+Part = Literal["train", "held"]   # which part of a sequence with hold_back (module docstring)
 
 FRAMES_LAYOUT = Layout("frame folder", "<root>/<frame>.png (or .jpg, ...) in order, or "
                        "<root>/<sequence>/<frame>.png", "your own footage (extract a video with "

@@ -1,7 +1,7 @@
 """Starting a run's networks from trained ones (``init_from``): a fine-tuning stage.
 
 ``init_from`` names a run folder (its latest committed checkpoint), a checkpoint manifest, or weights the
-task ships by name (``init_from: general``: the task's :meth:`~coteach.runtime.task.Task.shipped_networks`).
+task ships by name (``init_from: general``: the task's optional ``shipped_networks`` hook, coteach/runtime/task.py).
 Peer ``i`` starts from network ``i mod n`` of the source's ``n`` networks, weights only: the optimiser and
 the schedule start afresh (ARFlow's and the paper's fine-tuning). Each file is checked against its
 sha256 before it is loaded (``weights_only``), as on resume. Across hosts the path must exist on every
@@ -46,6 +46,16 @@ def _manifest(init_from: str) -> tuple[Path, Manifest]:
         raise CheckpointError(f"init_from: {path} is not a run folder or a manifest.json (train that run "
                               f"first, or fix the path)")
     return path, read_latest(path)
+
+
+def check_source(task: object, init_from: str | None) -> None:
+    """Before a run starts: ``init_from`` naming weights the task does not ship (or whose files fail their
+    sha256) is a CheckpointError here, not a peer's failure after the run folder exists."""
+    if init_from and is_weights_name(init_from):
+        hook = shipped_networks_of(task)
+        if hook is None or not hook(init_from):
+            raise CheckpointError(f"init_from: {init_from!r} is neither a run folder nor weights this task ships "
+                                  f"(`coteach weights` lists them)")
 
 
 def shipped_networks_of(task: object) -> ShippedNetworks | None:

@@ -120,3 +120,11 @@ def test_the_commands_take_weights_by_name(tmp_path):
     assert listing.returncode == 0 and listing.stdout.startswith("general  (default): 1 network")
     for name in default_model.shipped():
         assert f"\n{name}" in "\n" + listing.stdout
+
+
+def test_launch_from_weights_the_task_does_not_ship_is_one_line_before_the_run_folder(tmp_path):
+    p = coteach("launch", "--config", "configs/demo.yaml", "--set", "init_from=nosuchweights", "--run-dir",
+                str(tmp_path / "run"), "--steps", "1", "--no-live")
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stdout + p.stderr
+    assert "init_from: 'nosuchweights' is neither a run folder nor weights this task ships" in p.stderr
+    assert not (tmp_path / "run").exists()
