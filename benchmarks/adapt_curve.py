@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from coteach.config import load_config
-from coteach.tasks.flow.adapt import QUALITY_KEYS, held_back_pairs_of, quality
+from coteach.tasks.flow.adapt import QUALITY_KEYS, held_back_pairs, quality
 from coteach.tasks.flow.tools import TOOLS
 
 DEV_SETS = ("kitti2012", "sintel-clean", "sintel-final", "middlebury", "chairs")
@@ -76,7 +76,7 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(2)
     cfg = load_config(str(args.run / "config.yaml"))
-    pairs = held_back_pairs_of(cfg.task_config.data, args.report_pairs)
+    pairs = held_back_pairs(cfg.task_config.data, args.report_pairs)
     dev = dev_samples()
     start = cfg.run.init_from
     steps = sorted(int(p.name.split("_")[1]) for p in (args.run / "checkpoints").glob("step_*")

@@ -102,7 +102,7 @@ def _start(args: argparse.Namespace, tools, adaptation) -> Path:
         create_run_dir(run_dir, cfg.yaml_text(), cfg.task, cfg.config_hash())
         source = {"source": str(args.source), "weights": weights, "sequences": list(args.sequences),
                   "held_back_pairs": footage.held_back_pairs(), "training_pairs": footage.training_pairs(),
-                  "frames_root": str(frames_root.resolve()), "report_pairs": args.report_pairs,
+                  "report_pairs": args.report_pairs,
                   "minutes": args.minutes, "plan": plan.describe()}
         atomic_write(run_dir / SOURCE_FILE, (json.dumps(source, indent=2) + "\n").encode())
     except BaseException:
@@ -144,7 +144,7 @@ class _Deadline:
             self.timer.cancel()
 
 
-def _report(run_dir: Path, tools, adaptation, task: str, device: str) -> dict[str, Any]:
+def _report(run_dir: Path, tools, adaptation, data_config, device: str) -> dict[str, Any]:
     """The no-ground-truth report of the starting weights and every checkpoint (cached per step)."""
     source = json.loads((run_dir / SOURCE_FILE).read_text(encoding="utf-8"))
     cached = {}
@@ -153,14 +153,17 @@ def _report(run_dir: Path, tools, adaptation, task: str, device: str) -> dict[st
             cached = {int(c["step"]): c for c in json.loads((run_dir / REPORT).read_text())["checkpoints"]}
         except (ValueError, KeyError, TypeError):
             cached = {}
-    pairs = adaptation.held_back_pairs(Path(source["frames_root"]), source["sequences"], source["report_pairs"])
+    pairs: list | None = None   # read only when a checkpoint is not cached yet
     steps = sorted(int(p.name.split("_")[1]) for p in (run_dir / "checkpoints").glob("step_*")
                    if (p / "manifest.json").is_file())
-    rows = []
+    rows: list[dict] = []
+    report: dict[str, Any] = {}
     for step in [0, *steps]:
         if step in cached:
             row = cached[step]
         else:
+            if pairs is None:
+                pairs = adaptation.held_back_pairs(data_config, source["report_pairs"])
             if step == 0:
                 network = tools.load(None, 0, device, weights=source["weights"])
             else:
@@ -169,17 +172,17 @@ def _report(run_dir: Path, tools, adaptation, task: str, device: str) -> dict[st
         rows.append(row)
         print("coteach adapt: " + ("before (the " + source["weights"] + " weights)" if step == 0 else f"step {step}")
               + ": " + ", ".join(f"{k} {row[k]:.4f}" for k in adaptation.quality_keys), flush=True)
-        atomic_write(run_dir / REPORT, (json.dumps(_summary(source, pairs, rows, run_dir, adaptation), indent=2)
-                                        + "\n").encode())
-    return _summary(source, pairs, rows, run_dir, adaptation)
+        report = _summary(source, rows, run_dir, adaptation)
+        atomic_write(run_dir / REPORT, (json.dumps(report, indent=2) + "\n").encode())
+    return report
 
 
-def _summary(source: dict, pairs: list, rows: list[dict], run_dir: Path, adaptation) -> dict[str, Any]:
+def _summary(source: dict, rows: list[dict], run_dir: Path, adaptation) -> dict[str, Any]:
     """The report: ``after`` and ``checkpoint`` are the checkpoint whose held-back ``select_by`` is best
     (the starting weights when none beats them), ``final`` the last checkpoint's figures."""
     sign = 1 if adaptation.select_higher else -1
     best = max(rows, key=lambda r: (sign * r[adaptation.select_by], r["step"]))
-    return {"source": source["source"], "held_back_pairs": source["held_back_pairs"], "report_pairs": len(pairs),
+    return {"source": source["source"], "held_back_pairs": source["held_back_pairs"], "report_pairs": rows[0]["pairs"],
             "before": _figures(rows[0], adaptation), "after": _figures(best, adaptation),
             "checkpoint": (str(run_dir / "checkpoints" / f"step_{best['step']:08d}" / "manifest.json")
                            if best["step"] else None),
@@ -222,7 +225,7 @@ def adapt(args: argparse.Namespace) -> int:
                                f"coteach adapt --resume {run_dir}")
         if status != 0 and not (status == 130 and deadline.fired):  # Ctrl-C: stop here, --resume continues
             return status
-    report = _report(run_dir, tools, adaptation, task, args.device if not args.resume else cfg.run.runtime.device)
+    report = _report(run_dir, tools, adaptation, cfg.task_config.data, cfg.run.runtime.device)
     if args.json:
         atomic_write(args.json, (json.dumps(report, indent=2) + "\n").encode())
     b, a = report["before"], report["after"]

@@ -51,6 +51,27 @@ def split_range(frames: int, hold_back: float, part: Part) -> range:
     return range(0, frames - held) if part == "train" else range(frames - held, frames)
 
 
+def find_sequences(root: Path, recursive: bool = True) -> list[tuple[str, list[Path]]]:
+    """``(name, frames)`` of every sequence under ``root``: the images directly in it (name ``""``), else
+    every folder below it that holds images (its relative path), frames in natural order."""
+    top = list_images(root)
+    if top or not recursive:
+        return [("", top)] if top else []
+    found = []
+    for d in sorted((p for p in root.rglob("*") if p.is_dir()), key=lambda p: str(p)):
+        frames = list_images(d)
+        if frames:
+            found.append((d.relative_to(root).as_posix(), frames))
+    return found
+
+
+def matching(found: list[tuple[str, list[Path]]], patterns: tuple[str, ...] | None) -> list[tuple[str, list[Path]]]:
+    """The sequences of ``found`` whose name matches one of ``patterns`` (fnmatch; none given: all)."""
+    if not patterns:
+        return found
+    return [(s, f) for s, f in found if any(fnmatch.fnmatchcase(s, pattern) for pattern in patterns)]
+
+
 class FrameFolder(FlowDataset):
     """Consecutive frames of one or more folders of images (unlabelled)."""
 
@@ -59,22 +80,11 @@ class FrameFolder(FlowDataset):
                  part: Part = "train", sequences: tuple[str, ...] | None = None):
         root = Path(root)
         require_dir(layout, root)
-        found: list[tuple[str, list[Path]]] = []
-        top = list_images(root)
-        if top:
-            found.append(("", top))
-        elif recursive:
-            for d in sorted((p for p in root.rglob("*") if p.is_dir()), key=lambda p: str(p)):
-                frames = list_images(d)
-                if frames:
-                    found.append((d.relative_to(root).as_posix(), frames))
-        if sequences:
-            chosen = [(s, f) for s, f in found if any(fnmatch.fnmatchcase(s, pattern) for pattern in sequences)]
-            if not chosen:
-                raise layout.error(root, f"no sequence under {root} matches {', '.join(sequences)} (there are: "
-                                         f"{', '.join(s or '.' for s, _ in found[:8])}{', ...' if len(found) > 8 else ''})")
-            found = chosen
-        sequences_found = found
+        found = find_sequences(root, recursive)
+        sequences_found = matching(found, sequences)
+        if sequences and not sequences_found:
+            raise layout.error(root, f"no sequence under {root} matches {', '.join(sequences)} (there are: "
+                                     f"{', '.join(s or '.' for s, _ in found[:8])}{', ...' if len(found) > 8 else ''})")
         self.pairs: list[tuple[Path, Path]] = []
         names: list[str] = []
         for seq, frames in sequences_found:

@@ -164,7 +164,8 @@ class Adaptation(Protocol):
         """The run's config mapping from the shipped weights' config ``base``."""
         ...
 
-    def held_back_pairs(self, frames_root: Path, sequences: list[str], limit: int) -> list:
+    def held_back_pairs(self, data_config: Any, limit: int) -> list:
+        """Up to ``limit`` held-back pairs of a run's ``data`` config section, spread over all of them."""
         ...
 
     def quality(self, predict: Predict, pairs: list) -> dict[str, float]:

@@ -33,8 +33,8 @@ from typing import Any, Callable, Iterable, Optional, Sequence
 import cv2
 import numpy as np
 
-from coteach.data.base import IMAGE_EXTENSIONS, DatasetError, list_images
-from coteach.data.frames import split_range
+from coteach.data.base import IMAGE_EXTENSIONS, DatasetError
+from coteach.data.frames import extract_frames, find_sequences, matching, split_range
 
 HOLD_BACK = 0.1
 FRAMES_FOLDER = "frames"          # where a video's frames go inside the run folder
@@ -89,21 +89,9 @@ def inspect_footage(source: str | Path, patterns: Sequence[str] = ()) -> Footage
         if source.suffix.lower() in IMAGE_EXTENSIONS:
             raise DatasetError(f"{source}: a single image; give the folder of frames it belongs to, or a video")
         return _inspect_video(source)
-    top = list_images(source)
-    found: dict[str, list[Path]] = {}
-    if top:
-        found[""] = top
-    else:
-        for d in sorted((p for p in source.rglob("*") if p.is_dir()), key=lambda p: str(p)):
-            frames = list_images(d)
-            if frames:
-                found[d.relative_to(source).as_posix()] = frames
-    if patterns:
-        import fnmatch
-
-        found = {k: v for k, v in found.items() if any(fnmatch.fnmatchcase(k, p) for p in patterns)}
-        if not found:
-            raise DatasetError(f"{source}: no sequence matches --sequences {' '.join(patterns)}")
+    found = dict(matching(find_sequences(source), tuple(patterns)))
+    if patterns and not found:
+        raise DatasetError(f"{source}: no sequence matches --sequences {' '.join(patterns)}")
     total = sum(len(v) for v in found.values())
     if total < MIN_FRAMES:
         raise DatasetError(f"{source}: {total} frame(s) found, adapting needs at least {MIN_FRAMES} consecutive "
@@ -151,24 +139,11 @@ def _inspect_video(path: Path) -> Footage:
 
 
 def write_frames(footage: Footage, run_dir: Path) -> Path:
-    """A video's frames as ``run_dir/frames/<stem>/000000.jpg, ...`` (JPEG quality 95); the folder to
+    """A video's frames as ``run_dir/frames/<stem>/000000.jpg, ...`` (OpenCV's JPEG, quality 95); the folder to
     train from. A folder SOURCE is used where it is: its own path."""
     if not footage.is_video:
         return footage.source
-    out = run_dir / FRAMES_FOLDER / footage.source.stem
-    out.mkdir(parents=True, exist_ok=True)
-    cap = cv2.VideoCapture(str(footage.source))
-    n = 0
-    try:
-        while n < footage.frame_count:
-            ok, frame = cap.read()
-            if not ok:
-                break
-            if not cv2.imwrite(str(out / f"{n:06d}.jpg"), frame, [cv2.IMWRITE_JPEG_QUALITY, 95]):
-                raise DatasetError(f"{out}: cannot write frame {n} (disk full or not writable?)")
-            n += 1
-    finally:
-        cap.release()
+    n = extract_frames(footage.source, run_dir / FRAMES_FOLDER / footage.source.stem, ".jpg", footage.frame_count)
     if n != footage.frame_count:
         raise DatasetError(f"{footage.source}: decoded {n} of {footage.frame_count} frames the second time")
     return run_dir / FRAMES_FOLDER
@@ -291,15 +266,7 @@ def _spread(dataset, limit: int) -> list[tuple[np.ndarray, np.ndarray]]:
     return [(dataset[i].img1, dataset[i].img2) for i in chosen]
 
 
-def held_back_pairs(frames_root: Path, sequences: Sequence[str], limit: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Up to ``limit`` held-back pairs of the footage under ``frames_root``, evenly spread over all of them."""
-    from coteach.data.frames import FrameFolder
-
-    return _spread(FrameFolder(frames_root, hold_back=HOLD_BACK, part="held", sequences=tuple(sequences) or None),
-                   limit)
-
-
-def held_back_pairs_of(data, limit: int) -> list[tuple[np.ndarray, np.ndarray]]:
+def held_back_pairs(data, limit: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """Up to ``limit`` held-back pairs of a run's ``data`` config: its own (kinds frames and video with
     ``hold_back``) or, for a mixture, of every source that holds frames back, ``limit`` shared among them."""
     from coteach.tasks.flow.dataset import open_frames
