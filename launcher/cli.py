@@ -14,7 +14,8 @@ from coteach.runtime.checkpoint import CheckpointError
 from coteach.runtime.coordinator import RunFailed
 from coteach.runtime.config import ConfigError
 from coteach.runtime.run_dir import RunDirError
-from launcher import adapt as adapt_module, evaluate as evaluate_module, export as export_module
+from launcher import adapt as adapt_module, average as average_module, evaluate as evaluate_module
+from launcher import export as export_module
 from launcher import infer as infer_module, weights as weights_module
 from launcher import monitor as monitor_module, plot as plot_module
 from launcher.errors import UsageError
@@ -91,6 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
                     description="Adapt shipped weights to footage: a video, a folder of frames or of sequences. "
                                 "Two co-teaching peers, the last 10 % of every sequence held back and "
                                 "reported on without ground truth, before and at every checkpoint.")
+
+    _module_command(sub, "average", average_module, "average",
+                    help="average a run's networks over a stretch of its checkpoints (weight averaging)",
+                    description="Write a run folder whose checkpoint holds every network averaged over the "
+                                "run's checkpoints from --from-step to --to-step (weights only: a start for "
+                                "init_from, or weights for infer/eval/export --checkpoint).")
 
     _module_command(sub, "weights", weights_module, "list_weights",
                     help="list the shipped weights with their recipes and measured figures",
