@@ -22,6 +22,14 @@ files side by side (the allow-list ``allowed/peer<i>.key`` may be flat as ``peer
 
 The staged folder is removed when the entrypoint ends (a dry run too), or at once when staging fails.
 
+Started as root, the entrypoint stays root only for what needs it: reading the mounted keys (a Secret of
+any mode; Kubernetes mounts them through links, which are followed), handing the folders coteach writes
+(COTEACH_RUN_DIR, COTEACH_RANK_DIR) to the user, and starting that user's processes (each incarnation of
+a worker). It follows no link in ``/work``: each of those folders is opened with ``O_NOFOLLOW`` (a link
+there is refused in one line) and handed over through its descriptor (``fchown``); a rank's lock file is
+opened with ``O_NOFOLLOW``, a plain file only, under the user's own uid and gid (``seteuid``: what root
+would create or open there, the user creates or opens); the staged keys are handed over with ``lchown``.
+
 coteach runs as a child process: SIGTERM (``docker stop``, a deleted pod) reaches the coordinator (and
 ``coteach launch``) as SIGINT (it finishes the step, checkpoints and stops the peers), a worker as SIGTERM. A worker that the
 coordinator stops to restart the run after a fault is started again at once, in the same container,
@@ -32,6 +40,7 @@ number, 143 for SIGTERM, as when the signal ends a running worker.
 """
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 import pwd
@@ -39,11 +48,13 @@ import shlex
 import shutil
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import tempfile
 import threading
 from pathlib import Path
+from typing import Iterator
 
 from coteach.runtime import protocol
 
@@ -175,30 +186,55 @@ def _stage(src: Path, dst: Path, source: str, role: str, rank: int | None) -> No
 
 # -- ranks -------------------------------------------------------------------------------------------
 
-def claim_rank(folder: str, peers: int) -> tuple[int, int]:
+def claim_rank(folder: str, peers: int, user: pwd.struct_passwd | None = None) -> tuple[int, int]:
     """(rank, fd): the first rank whose lock file in ``folder`` no live process holds; the lock lasts
-    as long as this process (a restarted container gets a free rank back)."""
+    as long as this process (a restarted container gets a free rank back). With ``user`` (a root
+    entrypoint) the folder is handed to that user and the lock files are opened as that user."""
     root = Path(folder)
-    root.mkdir(parents=True, exist_ok=True)
-    for rank in range(peers):
-        fd = os.open(root / f"rank{rank}.lock", os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            continue
-        return rank, fd
+    dir_fd = open_folder(root, "COTEACH_RANK_DIR")
+    try:
+        if user is not None:
+            _give(dir_fd, user)
+        with as_user(user):
+            for rank in range(peers):
+                fd = _open_lock(dir_fd, root / f"rank{rank}.lock")
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    os.close(fd)
+                    continue
+                return rank, fd
+    finally:
+        os.close(dir_fd)
     raise EntryError(f"COTEACH_RANK=auto: all {peers} ranks in {folder} are taken (more peer containers than "
                      f"COTEACH_PEERS={peers}?)")
 
 
-def worker_rank(peers: int | None) -> tuple[int | None, str, int | None]:
-    """(rank or None, where it came from, the lock's fd)."""
+def _open_lock(dir_fd: int, path: Path) -> int:
+    """A rank's lock file (made if missing), never through a link: a lock is a plain file (read-only is
+    enough for flock, and lets a user lock a file an older root entrypoint made)."""
+    try:
+        fd = os.open(path.name, os.O_RDONLY | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, 0o644,
+                     dir_fd=dir_fd)
+    except OSError as exc:
+        if os.path.islink(path):
+            raise EntryError(f"{path}: a symbolic link, not a lock file; remove it (links in COTEACH_RANK_DIR "
+                             f"are never followed)") from None
+        raise EntryError(f"{path}: cannot open the rank's lock file ({exc.strerror}); COTEACH_RANK_DIR must be "
+                         f"writable by uid {os.geteuid()}") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise EntryError(f"{path}: not a plain file; remove it (COTEACH_RANK_DIR holds only rank<i>.lock files)")
+    return fd
+
+
+def worker_rank(peers: int | None, user: pwd.struct_passwd | None = None) -> tuple[int | None, str, int | None]:
+    """(rank or None, where it came from, the lock's fd); ``user``: whom a root entrypoint runs coteach as."""
     value = env("COTEACH_RANK")
     if value == "auto":
         if peers is None:
             raise EntryError("COTEACH_RANK=auto needs COTEACH_PEERS (how many ranks there are)")
-        rank, fd = claim_rank(env("COTEACH_RANK_DIR", "/work/ranks") or "", peers)
+        rank, fd = claim_rank(env("COTEACH_RANK_DIR", "/work/ranks") or "", peers, user)
         return rank, "auto", fd
     if value is not None:
         return env_int("COTEACH_RANK"), "COTEACH_RANK", None
@@ -234,11 +270,11 @@ def coordinator_command() -> tuple[list[str], Path | None]:
     return cmd + extra, keys
 
 
-def worker_command() -> tuple[list[str], int | None, Path | None]:
+def worker_command(user: pwd.struct_passwd | None = None) -> tuple[list[str], int | None, Path | None]:
     """The worker's command, the fd of its rank lock (None unless COTEACH_RANK=auto) and its staged
-    key folder (None without CURVE)."""
+    key folder (None without CURVE); ``user``: whom a root entrypoint runs coteach as."""
     peers = env_int("COTEACH_PEERS", low=1)
-    rank, origin, fd = worker_rank(peers)
+    rank, origin, fd = worker_rank(peers, user)
     if rank is not None and peers is not None and rank >= peers:
         raise EntryError(f"rank {rank} (from {origin}) is outside 0..{peers - 1} (COTEACH_PEERS={peers})")
     connect = env("COTEACH_CONNECT", f"tcp://{env('COTEACH_COORDINATOR', 'coordinator')}:{port()}") or ""
@@ -273,18 +309,66 @@ def run_as() -> pwd.struct_passwd | None:
         return None  # outside the image: stay root
 
 
-def _hand_over(paths: list[Path], user: pwd.struct_passwd) -> None:
-    for path in paths:
-        path.mkdir(parents=True, exist_ok=True)
-        if path.stat().st_uid != user.pw_uid:
-            os.chown(path, user.pw_uid, user.pw_gid)  # the folder itself: a fresh volume is root's
+def open_folder(path: Path, variable: str) -> int:
+    """A descriptor of the folder ``path`` (made, with its parents, if missing), opened with ``O_NOFOLLOW``:
+    root never creates or hands over anything through a link at the folder (its parents are the operator's)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with contextlib.suppress(FileExistsError):
+        os.mkdir(path, 0o755)
+    try:
+        return os.open(path, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | os.O_CLOEXEC)
+    except OSError as exc:
+        if os.path.islink(path):
+            raise EntryError(f"{variable}={path}: a symbolic link; set {variable} to a real folder (the entrypoint "
+                             f"does not follow links there)") from None
+        raise EntryError(f"{variable}={path}: not a folder ({exc.strerror})") from None
+
+
+def _give(fd: int, user: pwd.struct_passwd) -> None:
+    """Hand the folder open at ``fd`` to ``user`` (the folder itself: a fresh volume is root's)."""
+    if os.fstat(fd).st_uid != user.pw_uid:
+        os.fchown(fd, user.pw_uid, user.pw_gid)
+
+
+@contextlib.contextmanager
+def as_user(user: pwd.struct_passwd | None) -> Iterator[None]:
+    """Root's effective uid, gid and groups switched to ``user``'s inside (as the child gets them: no extra
+    groups), root's back after; nothing changes without a user or when not root."""
+    if user is None or os.geteuid() != 0:
+        yield
+        return
+    egid, groups = os.getegid(), os.getgroups()
+    try:
+        os.setgroups([])
+        os.setegid(user.pw_gid)
+        os.seteuid(user.pw_uid)
+    except OSError as exc:
+        raise EntryError(f"cannot act as {user.pw_name} (uid {user.pw_uid}): {exc.strerror}; give the container "
+                         f"CAP_SETUID and CAP_SETGID, or start it as that user (--user)") from None
+    try:
+        yield
+    finally:
+        os.seteuid(0)
+        os.setegid(egid)
+        os.setgroups(groups)
+
+
+def _hand_over(paths: dict[str, Path], user: pwd.struct_passwd) -> None:
+    """The folders coteach writes (variable -> folder), made if missing and handed to ``user``."""
+    for variable, path in paths.items():
+        fd = open_folder(path, variable)
+        try:
+            _give(fd, user)
+        finally:
+            os.close(fd)
 
 
 def _chown_tree(root: Path, user: pwd.struct_passwd) -> None:
-    for folder, _, files in os.walk(root):
-        os.chown(folder, user.pw_uid, user.pw_gid)
-        for name in files:
-            os.chown(os.path.join(folder, name), user.pw_uid, user.pw_gid)
+    """The staged keys to ``user``: links are changed themselves (lchown), never what they point to."""
+    os.chown(root, user.pw_uid, user.pw_gid, follow_symlinks=False)
+    for folder, dirs, files in os.walk(root):  # followlinks=False: a linked folder is not entered
+        for name in dirs + files:
+            os.chown(os.path.join(folder, name), user.pw_uid, user.pw_gid, follow_symlinks=False)
 
 
 # -- running -----------------------------------------------------------------------------------------
@@ -438,15 +522,15 @@ def main(argv: list[str], on_staged=None) -> int:
     lock_fd = keys = None
     if role == "coordinator":
         cmd, keys = coordinator_command()
-        writable = [Path(env("COTEACH_RUN_DIR", "/work/run") or "")]
+        writable = {"COTEACH_RUN_DIR": Path(env("COTEACH_RUN_DIR", "/work/run") or "")}
     elif role == "worker":
-        cmd, lock_fd, keys = worker_command()
-        writable = [Path(env("COTEACH_RUN_DIR", "/work/peer") or "")]
+        cmd, lock_fd, keys = worker_command(user)
+        writable = {"COTEACH_RUN_DIR": Path(env("COTEACH_RUN_DIR", "/work/peer") or "")}
     elif role in ("--help", "-h", "help"):
         print(__doc__)
         return 0
     else:
-        cmd, writable = [*COTEACH, *argv], []
+        cmd, writable = [*COTEACH, *argv], {}
     try:
         if keys is not None and user is not None:
             _chown_tree(keys, user)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -13,7 +14,9 @@ from coteach.data.base import DatasetError
 from coteach.runtime.checkpoint import CheckpointError
 from coteach.runtime.coordinator import RunFailed
 from coteach.runtime.config import ConfigError
+from coteach.runtime.protocol import printable
 from coteach.runtime.run_dir import RunDirError
+from coteach.runtime.stop_signals import exit_status, raise_on_sigterm, signal_name
 from launcher import adapt as adapt_module, average as average_module, evaluate as evaluate_module
 from launcher import export as export_module
 from launcher import infer as infer_module, weights as weights_module
@@ -189,6 +192,7 @@ def _cmd_configs(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    raise_on_sigterm()  # outside a run's graceful stop, SIGTERM unwinds like Ctrl-C (exit 143)
     try:
         if getattr(args, "config", None):  # a file, else a shipped config of that name
             from coteach.configs import resolve
@@ -198,18 +202,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     except USER_ERRORS as exc:
         if args.debug:
             raise
-        print(f"coteach: error: {exc}", file=sys.stderr)
+        print(f"coteach: error: {printable(str(exc))}", file=sys.stderr)  # may name a file
         return 2
     except RunFailed as exc:
         if args.debug:
             raise
-        print(f"coteach: run failed: {exc}", file=sys.stderr)
+        print(f"coteach: run failed: {printable(str(exc))}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (Terminated)
         if args.debug:
             raise
-        print("coteach: interrupted", file=sys.stderr)
-        return 130
+        signum = getattr(exc, "signum", signal.SIGINT)
+        print(f"coteach: interrupted ({signal_name(signum)})", file=sys.stderr)
+        return exit_status(signum)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -11,7 +11,9 @@ Two parts, so that a local run and a run watched over telemetry look the same:
   (redrawn a few times a second from its own thread, so the clock and the ETA move during long steps).
 
 Everything shown that comes from elsewhere (event texts, hosts, over telemetry: anything) goes in as
-``rich.text.Text``, never as markup, with control characters replaced.
+``rich.text.Text``, never as markup, through :func:`clean` (the protocol's :func:`~coteach.runtime.protocol.printable`
+rule: control, format and bidi characters escaped); numbers and times are drawn so that any finite value fits
+(a huge one in short ``g`` form, a time outside the platform's range as ``--:--:--``).
 """
 from __future__ import annotations
 
@@ -19,7 +21,6 @@ import collections
 import functools
 import math
 import os
-import re
 import socket
 import threading
 import time
@@ -36,11 +37,12 @@ from rich.text import Text
 
 from coteach.runtime.events import EventKind, RunEvent
 from coteach.runtime.local import RunObserver
+from coteach.runtime.protocol import printable
 from coteach.runtime.schedule import StepPlan
 from coteach.tasks import scalars_of
 
 EVENTS_SHOWN = 8
-_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f]")
+NUMBER_CHARS = 12  # a number wider than this is drawn as "{:.3g}" (1e+300, not 301 digits)
 STEP_TIME = ("step_time_s", "step s", "{:.2f}")
 
 
@@ -56,9 +58,19 @@ def peer_numbers(task: str | None) -> tuple[tuple[str, str, str], ...]:
 
 
 def clean(text: Any, limit: int = 500) -> str:
-    """``text`` as one printable line of at most ``limit`` characters."""
-    s = _CONTROL.sub("?", str(text).replace("\n", " ").replace("\t", " "))
+    """``text`` as one printable line (:func:`~coteach.runtime.protocol.printable`) of at most ``limit``
+    characters."""
+    s = printable(str(text), 2**62)
     return s if len(s) <= limit else s[: limit - 1] + "…"
+
+
+def fmt_clock(when: float) -> str:
+    """``HH:MM:SS`` of a unix time; ``--:--:--`` for one the platform cannot convert (1e300: an
+    OverflowError in ``time.localtime``, which in the live view's thread would freeze it)."""
+    try:
+        return time.strftime("%H:%M:%S", time.localtime(when))
+    except (OverflowError, OSError, ValueError):
+        return "--:--:--"
 
 
 def hostname() -> str:
@@ -102,7 +114,8 @@ def fmt_number(value: Any, fmt: str) -> str:
         return "?"
     if not math.isfinite(v):
         return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")
-    return fmt.format(v)
+    out = fmt.format(v)
+    return out if len(out) <= NUMBER_CHARS else f"{v:.3g}"
 
 
 @dataclass
@@ -399,7 +412,7 @@ def _peer_table(state: ConsoleState) -> Table:
 
 def _events(state: ConsoleState) -> Panel:
     shown = list(state.events)[-EVENTS_SHOWN:]
-    lines = [Text.assemble((time.strftime("%H:%M:%S ", time.localtime(ev.time)), "dim"), ev.text)
+    lines = [Text.assemble((fmt_clock(ev.time) + " ", "dim"), ev.text)
              for ev in shown] or [Text("no events yet", style="dim")]
     return Panel(Group(*lines), title="events", title_align="left", border_style="blue")
 
@@ -420,7 +433,10 @@ class LiveConsole(RunObserver):
         self._showwarning = None
 
     def _render(self) -> RenderableType:
-        return render(self.state)
+        try:
+            return render(self.state)
+        except Exception as exc:  # noqa: BLE001 - raised in rich's refresh thread, it would freeze the view for good
+            return Text(f"console: cannot draw this state ({type(exc).__name__}: {clean(exc, 200)})", style="bold red")
 
     def __enter__(self) -> "LiveConsole":
         self.live.start(refresh=True)

@@ -26,14 +26,21 @@ from coteach.runtime.task import Task
 
 
 def check_bind(bind: str | None, curve: bool, insecure: bool, peers: int = 2) -> None:
-    """Refuse to listen beyond this host without CURVE unless ``insecure`` (``--insecure``) says so."""
+    """Refuse to listen where others can connect (another host; for ipc, another user of this host:
+    a socket outside a private folder) without CURVE unless ``insecure`` (``--insecure``) says so."""
     if not bind or curve or insecure or is_loopback(bind):
         return
+    keys = (f"`coteach keys generate keys --peers {peers}` and add --set runtime.curve=true "
+            f"--set runtime.keys_dir=keys (workers: --keys)")
+    if bind.startswith("ipc://"):
+        raise ConfigError(
+            f"{bind} is not in a private folder (one only you can enter, mode 0700) and CURVE is off: any user of "
+            f"this host could join the run or feed it messages. Put the socket in such a folder (mkdir -m 700 DIR; "
+            f"--bind ipc://DIR/coordinator), or make keys with {keys}, or pass --insecure (see docs/security.md)")
     raise ConfigError(
         f"{bind} is reachable from other hosts and CURVE is off: anyone who can connect could join the run "
-        f"or feed it messages. Make keys with `coteach keys generate keys --peers {peers}` and add "
-        f"--set runtime.curve=true --set runtime.keys_dir=keys (workers: --keys), or pass --insecure "
-        f"on a network you trust (see docs/security.md)")
+        f"or feed it messages. Make keys with {keys}, or pass --insecure on a network you trust "
+        f"(see docs/security.md)")
 
 
 def worker_command(connect: str, rank: int, run_dir: Path, task: str, cfg: Config) -> list[str]:

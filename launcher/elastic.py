@@ -16,6 +16,16 @@ because another node failed keeps its own restart count). CURVE keys come
 from ``runtime.keys_dir`` on every host: the coordinator reads ``coordinator.key_secret`` and
 ``allowed/``, peer i ``coordinator.key`` and ``peer<i>.key_secret``.
 
+A gang joins only its own coordinator. Anyone who reaches torchrun's store can write the port key, so
+the store only says *when* to look: RANK 0 writes its port into the private run folder
+(``RUN/gang/coordinator.json``, a 0700 folder), and without ``runtime.keys_dir`` it also makes a fresh
+set of CURVE keys for every gang there (``RUN/gang/keys``): the peers connect to the port the run folder
+names, with the coordinator's public key, so a process at another port, or at this one once the
+coordinator is gone, never completes a handshake and never reads a HELLO. A store value that names
+another port for this gang is reported by name (the port and, on this host, the process holding it),
+and the gang trains on. ``--insecure`` leaves the keys out (plaintext, the port still from the run
+folder).
+
 The run folder: RANK 0 creates it (and records torchrun's run id in ``elastic.json``); the peers write
 their checkpoint files under the same ``--run-dir`` (a folder every node shares, for a gang over several
 nodes). A later gang of the same torchrun run (gang number > 0) continues the folder from
@@ -60,6 +70,10 @@ REQUIRED = ("RANK", "LOCAL_RANK", "WORLD_SIZE", "LOCAL_WORLD_SIZE", "MASTER_ADDR
 PORT_KEY = "coteach/coordinator_port"
 #: How many gangs of this torchrun run have started a coordinator (RANK 0 adds one).
 GANGS_KEY = "coteach/gangs"
+#: RANK 0's own word on where this gang's coordinator listens (and its keys): in the private run folder.
+GANG_FILE = Path("gang") / "coordinator.json"
+#: The fresh CURVE keys of the current gang, when the config names none (runtime.keys_dir).
+GANG_KEYS = Path("gang") / "keys"
 #: How long a stopped peer on the coordinator's node waits for torchrun to end it
 #: (leave_the_end_to_torchrun): torchrun polls its processes every --monitor-interval (0.1 s by default).
 END_GRACE_S = 30.0
@@ -198,11 +212,10 @@ def _recorded_run_id(run_dir: Path) -> str | None:
 
 
 def coordinator_rank(args: argparse.Namespace, env: GangEnv, cfg: Config) -> int:
-    from launcher.distributed import check_bind, launch_distributed
+    from launcher.distributed import launch_distributed
 
     rt = cfg.run.runtime
-    bind = f"tcp://{env.bind_host()}:{args.port or '*'}"
-    check_bind(bind, rt.curve, args.insecure, rt.peers)
+    bind = f"tcp://{env.bind_host()}:{args.port or '*'}"  # CURVE (the run's keys or the gang's) or --insecure
     if rt.curve:  # a missing key is an error before the run folder exists
         from coteach.runtime.security import load_allowlist, load_server_keys
 
@@ -219,11 +232,15 @@ def coordinator_rank(args: argparse.Namespace, env: GangEnv, cfg: Config) -> int
     if rt.max_restarts:
         print(f"coteach: runtime.max_restarts={rt.max_restarts} is not used under torchrun: a fault ends the gang "
               f"and torchrun --max-restarts ({env.max_restarts}) restarts it", flush=True)
-    run_cfg = cfg.replace_run(max_restarts=0)  # placement only: the config hash stays
+    keys = gang_keys(run_dir, rt.peers) if not rt.curve and not args.insecure else None
+    # placement only: the config hash stays
+    run_cfg = cfg.replace_run(max_restarts=0, **({"curve": True, "keys_dir": str(keys)} if keys else {}))
 
     def prepare(coordinator) -> None:
         coordinator.incarnation = gang  # drills of incarnation 0 act in the first gang only
-        store.set(PORT_KEY, coordinator.endpoint.rsplit(":", 1)[1])
+        port = int(coordinator.endpoint.rsplit(":", 1)[1])
+        write_gang_file(run_dir, gang, port, keys)  # first the run folder, then the store says "look"
+        store.set(PORT_KEY, f"{gang}:{port}")
 
     steps = None
     if args.steps is not None:  # the same bound on every restart: train until step --steps of the run
@@ -254,17 +271,19 @@ def peer_rank(args: argparse.Namespace, env: GangEnv, cfg: Config) -> int:
     from coteach.runtime.peer_process import EXIT_COORDINATOR_LOST, EXIT_STOPPED_UNFINISHED, PeerOptions, run_peer
     from launcher.worker import build_from_config_text
 
-    rt = cfg.run.runtime
-    curve = None
-    if rt.curve:
-        from coteach.runtime.security import load_client_keys
+    from coteach.runtime.security import load_client_keys
 
-        curve = load_client_keys(rt.keys_dir or "", env.peer_rank)
+    rt = cfg.run.runtime
     store = gang_store(env, rt.join_timeout_s)
-    port = coordinator_port(store, env.coordinator_host(), rt.join_timeout_s)
-    if isinstance(port, str):
-        print(f"coteach peer {env.peer_rank}: {port}", file=sys.stderr, flush=True)
+    found = coordinator_port(store, Path(args.run_dir), env.coordinator_host(), rt.join_timeout_s)
+    if isinstance(found, str):
+        print(f"coteach peer {env.peer_rank}: {found}", file=sys.stderr, flush=True)
         return EXIT_COORDINATOR_LOST
+    port, keys, redirect = found
+    if redirect:
+        print(f"coteach peer {env.peer_rank}: {redirect}", file=sys.stderr, flush=True)
+    keys_dir = rt.keys_dir if rt.curve else keys
+    curve = load_client_keys(keys_dir, env.peer_rank) if keys_dir else None
     opts = PeerOptions(connect=f"tcp://{env.coordinator_host()}:{port}", run_dir=Path(args.run_dir),
                        task_name=cfg.task, rank_hint=env.peer_rank, curve=curve, join_timeout_s=rt.join_timeout_s,
                        heartbeat_ivl_s=rt.heartbeat_ivl_s, heartbeat_timeout_s=rt.heartbeat_timeout_s,
@@ -294,24 +313,108 @@ def leave_the_end_to_torchrun(grace_s: float) -> None:
     time.sleep(grace_s)
 
 
-def coordinator_port(store, host: str, timeout_s: float) -> int | str:
-    """The port this gang's coordinator published, once ``host`` accepts connections on it (the port
-    of an earlier gang's coordinator, gone, is refused: read again), or why not within ``timeout_s``."""
+def gang_keys(run_dir: Path, peers: int) -> Path:
+    """Fresh CURVE keys for this gang (coordinator and ``peers`` peers) in the run folder's 0700 ``gang``."""
+    from coteach.runtime.security import generate_keys
+
+    folder = run_dir / GANG_KEYS.parent
+    folder.mkdir(mode=0o700, exist_ok=True)
+    os.chmod(folder, 0o700)
+    return generate_keys(run_dir / GANG_KEYS, peers, force=True)
+
+
+def write_gang_file(run_dir: Path, gang: int, port: int, keys: Path | None) -> None:
+    """RANK 0's record of where gang ``gang``'s coordinator listens (and its keys), for the peers."""
+    folder = run_dir / GANG_FILE.parent
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    os.chmod(folder, 0o700)
+    record = {"gang": gang, "port": port, "keys": str(keys.relative_to(run_dir)) if keys else None}
+    atomic_write(run_dir / GANG_FILE, (json.dumps(record) + "\n").encode())
+
+
+def read_gang_file(run_dir: Path) -> dict | None:
+    """The coordinator's record (:func:`write_gang_file`), or None while there is none or it is malformed."""
+    try:
+        raw = json.loads((run_dir / GANG_FILE).read_text(encoding="utf-8"))
+        gang, port, keys = raw["gang"], raw["port"], raw["keys"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if type(gang) is not int or type(port) is not int or not 0 < port < 65536:
+        return None
+    if keys is not None and (not isinstance(keys, str) or Path(keys).is_absolute() or ".." in Path(keys).parts):
+        return None
+    return raw
+
+
+def _store_value(text: bytes) -> tuple[int, int] | None:
+    """``gang:port`` as RANK 0 writes it, or None for anything else."""
+    try:
+        gang, port = (int(v) for v in text.decode().split(":"))
+    except (UnicodeDecodeError, ValueError):
+        return None
+    return gang, port
+
+
+def holder_of_port(port: int) -> str:
+    """Who listens on TCP ``port`` on this host, as far as /proc tells (``pid 123 (python3 x.py)``), or ''."""
+    from coteach.runtime.protocol import printable
+
+    inodes = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            rows = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            cols = row.split()
+            if len(cols) > 9 and cols[3] == "0A" and int(cols[1].rsplit(":", 1)[1], 16) == port:  # 0A: LISTEN
+                inodes.add(f"socket:[{cols[9]}]")
+    for proc in Path("/proc").glob("[0-9]*"):
+        try:
+            if not inodes.isdisjoint(os.readlink(fd) for fd in (proc / "fd").iterdir()):
+                cmd = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+                return f"pid {proc.name} ({printable(cmd, 120)})"
+        except OSError:  # gone, or another user's
+            continue
+    return ""
+
+
+def coordinator_port(store, run_dir: Path, host: str, timeout_s: float) -> tuple[int, Path | None, str] | str:
+    """Where this gang's coordinator listens: ``(port, its keys folder or None, a redirect report or '')``,
+    once RANK 0 has written its record of the current gang into the run folder and ``host`` accepts
+    connections on that port; or why not within ``timeout_s``. The store's ``gang:port`` only says when
+    to look: a value for the current gang that names another port is a redirect attempt (reported)."""
     deadline = time.monotonic() + timeout_s
     while True:
         try:  # the first read waits for the key (the store's timeout); later ones return at once
-            port = int(store.get(PORT_KEY).decode())
+            published = _store_value(store.get(PORT_KEY))
+            gang = int(store.add(GANGS_KEY, 0)) - 1
         except (RuntimeError, ValueError) as exc:  # DistStoreError (a timeout) is a RuntimeError
             return (f"the coordinator (RANK 0) did not publish its port within {timeout_s:.0f} s "
                     f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})")
+        record = read_gang_file(run_dir)
+        current = record is not None and record["gang"] == gang
         left = deadline - time.monotonic()
-        try:
-            with socket.create_connection((host, port), timeout=max(0.1, min(2.0, left))):
-                return port
-        except OSError:
-            pass
+        if current:
+            port = record["port"]
+            try:
+                with socket.create_connection((host, port), timeout=max(0.1, min(2.0, left))):
+                    pass
+            except OSError:
+                pass
+            else:
+                redirect = ""
+                if published is not None and published[0] == gang and published[1] != port:
+                    holder = holder_of_port(published[1])
+                    redirect = (f"torchrun's store names port {published[1]} for this gang's coordinator"
+                                f"{f', held by {holder}' if holder else ''}, but RANK 0 wrote port {port} into "
+                                f"{run_dir / GANG_FILE}: another process wrote the store's {PORT_KEY} (a redirect "
+                                f"attempt); joining the coordinator at port {port}")
+                return port, (run_dir / record["keys"] if record["keys"] else None), redirect
         if left <= 0:
-            return f"the coordinator's port {host}:{port} did not accept connections within {timeout_s:.0f} s"
+            where = (f"its port {host}:{record['port']} did not accept connections" if current
+                     else f"RANK 0 wrote no record of gang {gang} into {run_dir / GANG_FILE}")
+            return f"the coordinator of this gang was not found within {timeout_s:.0f} s ({where})"
         time.sleep(0.2)
 
 
@@ -330,4 +433,4 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 __all__ = ["GangEnv", "elastic", "add_arguments", "check_gang", "coordinator_port", "leave_the_end_to_torchrun",
-           "open_or_create", "write_error_file"]
+           "open_or_create", "read_gang_file", "write_gang_file", "write_error_file"]

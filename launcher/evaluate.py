@@ -21,6 +21,7 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
+from coteach.runtime.protocol import printable
 from coteach.tasks.tools import Scores, TaskTools
 from launcher.errors import UsageError
 from launcher.tools import DEFAULT_TASK, add_task_argument, add_weights_argument, predictor, task_name, task_tools
@@ -93,18 +94,22 @@ def model_predictor(checkpoint: str | None, peer: int | None, task: str = DEFAUL
 
 
 def print_table(scores: Scores) -> None:
+    """The scores as a table on stdout. Sample names are file names and the title names a dataset folder
+    and a checkpoint: they go in as Text through ``printable``, never as markup (``[/x]`` in a file name
+    would raise, an ESC would reach the terminal)."""
     from rich.console import Console
     from rich.table import Table
+    from rich.text import Text
 
     result = scores.result
-    table = Table(title=f"{result['dataset']}: {result['method']}")
+    table = Table(title=Text(printable(f"{result['dataset']}: {result['method']}", 4096)))
     table.add_column("name", justify="left")
     for c in scores.columns:
         table.add_column(c, justify="right")
     fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
     for row in result["samples"]:
-        table.add_row(row["name"], *(fmt(row.get(c)) for c in scores.columns))
-    table.add_row("[b]mean[/b]", *(fmt(scores.mean.get(c)) for c in scores.columns))
+        table.add_row(Text(printable(row["name"], 4096)), *(fmt(row.get(c)) for c in scores.columns))
+    table.add_row(Text("mean", style="bold"), *(fmt(scores.mean.get(c)) for c in scores.columns))
     Console().print(table)
 
 
@@ -112,7 +117,7 @@ def _write_json(path: str | None, data) -> None:
     if path:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         Path(path).write_text(json.dumps(data, indent=2), encoding="utf-8")
-        print(f"coteach: results in {path}")
+        print(f"coteach: results in {printable(path, 4096)}")
 
 
 def _model_source(tools: TaskTools, task: str, checkpoint: str | None, peer: int | None,

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from coteach.runtime.protocol import printable
 from coteach.tasks.tools import InferOptions
 from launcher.errors import UsageError
 from launcher.tools import add_task_argument, add_weights_argument, predictor, task_name, task_tools
@@ -94,11 +95,24 @@ def terminal_preview(images: list[np.ndarray], columns: int = 40):
     return text
 
 
+def shown(name: object) -> str:
+    """A file or pair name as printed: one line, control and bidi characters escaped (a file name is anyone's)."""
+    return printable(str(name), 4096)
+
+
+def progress_columns() -> tuple:
+    """The progress bar's columns; the last shows the pair's name as plain text, never as rich markup
+    (``[/x]`` in a file name would raise, ``[blink]`` would apply)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    return (TextColumn("[bold]infer"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+            TextColumn("ETA"), TimeRemainingColumn(), TextColumn("{task.description}", markup=False))
+
+
 def infer(args: argparse.Namespace) -> int:
     import torch
     from rich.console import Console
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                               TimeRemainingColumn)
+    from rich.progress import Progress
 
     from coteach.data.base import DatasetError
 
@@ -127,19 +141,17 @@ def infer(args: argparse.Namespace) -> int:
     videos: list[Path] = []
     written = 0
     first: list[np.ndarray] = []
-    columns = (TextColumn("[bold]infer"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-               TextColumn("ETA"), TimeRemainingColumn(), TextColumn("{task.description}"))
-    with Progress(*columns, console=stderr, disable=not stderr.is_terminal) as progress:
+    with Progress(*progress_columns(), console=stderr, disable=not stderr.is_terminal) as progress:
         bar = progress.add_task("", total=total)
         for source in sources:
             video = _VideoOut(out / f"{source.name}_{tools.prediction}.mp4", source.fps) if args.video else None
             try:
                 for pair in source.pairs():
                     if pair.first.shape != pair.second.shape:
-                        raise DatasetError(f"pair {pair.name}: the views differ in size "
+                        raise DatasetError(f"pair {shown(pair.name)}: the views differ in size "
                                            f"({pair.first.shape[1]}x{pair.first.shape[0]} and "
                                            f"{pair.second.shape[1]}x{pair.second.shape[0]})")
-                    progress.update(bar, description=pair.name)
+                    progress.update(bar, description=shown(pair.name))
                     prediction = predict(pair.first, pair.second)
                     base = out / pair.name
                     base.parent.mkdir(parents=True, exist_ok=True)
@@ -156,16 +168,17 @@ def infer(args: argparse.Namespace) -> int:
                     video.close()
                     if video.writer is not None:
                         videos.append(video.path)
-    print(f"coteach: {written} {tools.predictions} ({tools.outputs(options)}) in {out} from {label}", flush=True)
+    print(f"coteach: {written} {tools.predictions} ({tools.outputs(options)}) in {shown(out)} from {shown(label)}",
+          flush=True)
     for v in videos:
-        print(f"  video: {v}", flush=True)
+        print(f"  video: {shown(v)}", flush=True)
     if args.preview and first:
         console = Console()
         if console.is_terminal:
             console.print(terminal_preview(first))
-            print(f"  left: the first view; right: its {tools.prediction} ({first_name}; {tools.legend})",
+            print(f"  left: the first view; right: its {tools.prediction} ({shown(first_name)}; {tools.legend})",
                   flush=True)
         else:
-            print(f"  the {tools.prediction} of the first pair: {first_name} ({tools.legend}; drawn here when "
+            print(f"  the {tools.prediction} of the first pair: {shown(first_name)} ({tools.legend}; drawn here when "
                   f"run in a terminal)", flush=True)
     return 0

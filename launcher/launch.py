@@ -21,6 +21,7 @@ from coteach.runtime.events import RunEvent
 from coteach.runtime.local import LocalRuntime, RunObserver, RunResult
 from coteach.runtime.run_dir import RunInfo, create_run_dir, default_run_dir, open_run_dir
 from coteach.runtime.schedule import StepPlan
+from coteach.runtime.stop_signals import exit_status
 from coteach.runtime.warm_start import check_source
 from coteach.tasks import scalars_of
 
@@ -199,7 +200,7 @@ def summary(result: RunResult, run_dir: Path, resume_cmd: str, task: str,
     lines.append(f"  plots: coteach plot {run_dir}")
     if result.interrupted:
         lines.append(f"  resume with: {resume_cmd}")
-        return lines, 130
+        return lines, exit_status(result.stop_signal)  # 130 after SIGINT, 143 after SIGTERM
     return lines, 0
 
 

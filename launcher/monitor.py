@@ -4,7 +4,9 @@ A SUB socket on the run's telemetry (``runtime.telemetry_bind``, see launcher/te
 listens: attaching, detaching (Ctrl-C) or a slow monitor never disturbs the run. Every message is
 checked (``MAXMSGSIZE`` on the socket, then :func:`launcher.telemetry.parse_message`: event records
 with exact keys, a known kind and its fields' types); invalid ones (an unknown event kind too) are
-dropped and counted. Events arrive as records (coteach/runtime/events.py) and are rendered here. The
+dropped and counted; every text it shows or prints (the summary too) comes out of ``parse_message`` cleaned
+(the protocol's ``printable`` rule) and is drawn as text, never as markup. Events arrive as records
+(coteach/runtime/events.py) and are rendered here. The
 monitor follows one run: the first it hears of, or a newer one that announces itself on the same
 address. It exits when the run ends (printing the run's summary), on Ctrl-C, or after ``--timeout``
 seconds without a valid message.

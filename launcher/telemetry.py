@@ -1,7 +1,8 @@
 """Telemetry: what ``coteach launch`` publishes on ``runtime.telemetry_bind`` and ``coteach monitor`` reads.
 
 A ZeroMQ PUB socket; every message is two frames ``[b"telemetry", JSON object]`` of at most
-:data:`MAX_BYTES` (JSON only, nothing is ever pickled). Subscribers attach and detach at any time
+:data:`MAX_BYTES` (strict JSON only: no ``NaN`` or ``Infinity``, a number that is not finite goes as null;
+nothing is ever pickled). Subscribers attach and detach at any time
 without the run noticing (a PUB socket never waits for them: a slow one loses messages, see ``SNDHWM``).
 
 Format version :data:`VERSION` (2): every message carries ``"v": 2``; a message without it (version 1,
@@ -22,11 +23,15 @@ whose events were sentences: ``text``) or with another is dropped. Message types
 
 :func:`parse_message` checks every received message against these shapes (sizes, key sets, types,
 ranges; an event record by ``coteach.runtime.events.from_dict``: exact keys, a known kind, its exact
-fields and types, bounded sizes) and returns a cleaned copy, or None for anything else (an unknown
-event kind included); the monitor drops and counts those.
+fields and types, bounded sizes; an event's time within ``0..MAX_TIME``) and returns a cleaned copy (every
+text through the protocol's ``printable`` rule), or None for anything else (an unknown event kind included);
+the monitor drops and counts those. Its limits are the run's own: whatever a valid run can send passes
+(peers: ``runtime.peers``' bound; a record: the runtime's keys plus a DONE's ``protocol.MAX_SCALARS`` losses,
+named like the protocol's names, ``protocol.MAX_NAME_CHARS``), so a monitor never drops a real step.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import socket
@@ -36,18 +41,31 @@ from typing import Any, Sequence
 
 import zmq
 
+from coteach.runtime import protocol
 from coteach.runtime.config import ConfigError
-from coteach.runtime.coordinator import TELEMETRY_VERSION as VERSION
+from coteach.runtime.coordinator import TELEMETRY_TOPIC, TELEMETRY_VERSION as VERSION
 from coteach.runtime.events import EventError, RunEvent, fit, from_dict
 from coteach.runtime.local import RunObserver
+from coteach.runtime.metrics import RECORD_KEYS, json_safe
+from coteach.runtime.run_config import RuntimeConfig
 from coteach.runtime.schedule import StepPlan
 from coteach.runtime.sockets import telemetry_pub
 from launcher.console import ConsoleState, clean
 
-TOPIC = b"telemetry"
-MAX_BYTES = 256 * 1024
-MAX_PEERS = 64
-MAX_RECORD_KEYS = 48
+
+def _config_bound(name: str) -> int:
+    """The upper bound that RuntimeConfig declares for its field ``name`` (coteach/runtime/run_config.py)."""
+    return int(next(f for f in dataclasses.fields(RuntimeConfig) if f.name == name).metadata["bounds"][1])
+
+
+TOPIC = TELEMETRY_TOPIC
+#: A message's size: the largest step message the limits below allow (MAX_PEERS records of MAX_RECORD_KEYS
+#: numbers under MAX_NAME-character names) is about 400 KB; tests/launcher/test_console.py checks that it fits.
+MAX_BYTES = 1024 * 1024
+MAX_PEERS = _config_bound("peers")  # a run's peers (runtime.peers)
+MAX_NAME = protocol.MAX_NAME_CHARS  # a record's key (a DONE's loss name), a run id
+MAX_RECORD_KEYS = len(RECORD_KEYS) + protocol.MAX_SCALARS  # the runtime's keys and a DONE's losses
+MAX_TIME = 253402300799.0  # an event's unix time: at most 9999-12-31 23:59:59 UTC (time.localtime's range)
 INFO_EVERY_S = 2.0
 EVENTS_REPLAYED = 20
 _HEADER_KEYS = ("run_dir", "run_id", "task", "config", "runtime", "topology", "peers", "epochs", "epoch_size",
@@ -106,7 +124,7 @@ class TelemetryPublisher(RunObserver):
     def _send(self, body: dict) -> None:
         if self.closed:
             return
-        data = json.dumps({**body, "v": VERSION}, allow_nan=False, default=str).encode()
+        data = json.dumps(json_safe({**body, "v": VERSION}), allow_nan=False, default=str).encode()
         if len(data) > MAX_BYTES:
             return
         try:
@@ -211,6 +229,15 @@ def _opt_num(v: Any) -> float | None:
     return None if v is None else _num(v)
 
 
+def _time(v: Any) -> float:
+    """An event's unix time, within what ``time.localtime`` converts everywhere (1e300 would raise in the
+    live view's thread and freeze it)."""
+    t = _num(v)
+    if not 0.0 <= t <= MAX_TIME:
+        raise _Bad
+    return t
+
+
 def _str(v: Any, limit: int) -> str:
     if not isinstance(v, str) or len(v) > limit:
         raise _Bad
@@ -242,9 +269,9 @@ def _record(v: Any) -> dict[str, Any]:
     for key, value in raw.items():
         if key in out:
             continue
-        if not isinstance(key, str) or len(key) > 40:
+        if not isinstance(key, str) or len(key) > MAX_NAME:
             raise _Bad
-        out[clean(key, 40)] = _opt_num(value)  # every other value is a number or null (non-finite)
+        out[clean(key, MAX_NAME)] = _opt_num(value)  # every other value is a number or null (non-finite)
     return out
 
 
@@ -254,11 +281,11 @@ def _step(body: dict) -> dict[str, Any]:
     if not records or any(r["step"] != step for r in records) or len({r["peer"] for r in records}) != len(records):
         raise _Bad
     rejected = body.get("rejected")
-    out = {"type": "step", "run_id": _str(body.get("run_id"), 64), "step": step, "records": records,
+    out = {"type": "step", "run_id": _str(body.get("run_id"), MAX_NAME), "step": step, "records": records,
            "wall_s": _opt_num(body.get("wall_s")), "relay_s": _opt_num(body.get("relay_s")),
            "incarnation": _opt_int(body.get("incarnation"))}
     if rejected is not None:
-        out["rejected"] = {_str(k, 40): _int(n) for k, n in _dict(rejected, 32).items()}
+        out["rejected"] = {_str(k, MAX_NAME): _int(n) for k, n in _dict(rejected, 32).items()}
     return out
 
 
@@ -286,8 +313,8 @@ def _run(body: dict) -> dict[str, Any]:
         e = _list(e, 3)
         if len(e) != 3:
             raise _Bad
-        events.append((_int(e[0]), _num(e[1]), _run_event(e[2])))
-    return {"type": "run", "run_id": _str(body.get("run_id"), 64), "header": header,
+        events.append((_int(e[0]), _time(e[1]), _run_event(e[2])))
+    return {"type": "run", "run_id": _str(body.get("run_id"), MAX_NAME), "header": header,
             "first_step": _opt_int(body.get("first_step")), "last_step": _opt_int(body.get("last_step")),
             "steps_done": _opt_int(body.get("steps_done")), "status": _str(body.get("status", "running"), 32),
             "elapsed_s": _opt_num(body.get("elapsed_s")), "incarnation": _opt_int(body.get("incarnation")),
@@ -322,15 +349,15 @@ _EVENT_KEYS = {"type", "v", "run_id", "seq", "time", "event"}
 def _event(body: dict) -> dict[str, Any]:
     if set(body) != _EVENT_KEYS:
         raise _Bad
-    return {"type": "event", "run_id": _str(body["run_id"], 64), "seq": _int(body["seq"]),
-            "time": _num(body["time"]), "event": _run_event(body["event"])}
+    return {"type": "event", "run_id": _str(body["run_id"], MAX_NAME), "seq": _int(body["seq"]),
+            "time": _time(body["time"]), "event": _run_event(body["event"])}
 
 
 def _end(body: dict) -> dict[str, Any]:
     status = _str(body.get("status"), 32)
     if status not in ("done", "interrupted", "failed"):
         raise _Bad
-    return {"type": "end", "run_id": _str(body.get("run_id"), 64), "status": status,
+    return {"type": "end", "run_id": _str(body.get("run_id"), MAX_NAME), "status": status,
             "summary": [_str(line, 2000) for line in _list(body.get("summary", []), 50)]}
 
 

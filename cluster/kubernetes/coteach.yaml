@@ -92,7 +92,7 @@ spec:
       labels: {app.kubernetes.io/name: coteach, app.kubernetes.io/component: peer}
     spec:
       restartPolicy: OnFailure    # a crashed peer restarts in its pod (same rank, same checkpoint files)
-      terminationGracePeriodSeconds: 30
+      terminationGracePeriodSeconds: 120   # SIGTERM: LEAVE, the coordinator checkpoints the step and stops the run
       securityContext: {runAsUser: 1000, runAsGroup: 1000, runAsNonRoot: true, fsGroup: 1000}
       containers:
         - name: peer

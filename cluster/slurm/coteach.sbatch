@@ -8,10 +8,13 @@
 #          --set runtime.curve=true --set runtime.keys_dir=/shared/keys
 #
 # RUN_DIR must be a folder every node shares (the coordinator writes the manifests and metrics there,
-# every peer its checkpoint files). Over several nodes use CURVE (keys from `coteach keys generate`,
-# in a folder only the job's user can read) or pass --insecure on a network you trust.
+# every peer its checkpoint files). Every gang is encrypted: with CURVE keys from `coteach keys generate` (in a
+# folder only the job's user can read) or, without them, fresh keys RANK 0 writes into RUN_DIR/gang.
 # The script passes --resume: a requeued job (scontrol requeue, or --requeue after a node failure)
-# continues RUN_DIR from its last committed checkpoint. See docs/cluster.md, "Slurm".
+# continues RUN_DIR from its last committed checkpoint. --signal=TERM@120: Slurm sends SIGTERM 120 s before
+# the time limit (as it does on preemption and scancel); torchrun passes it to the gang, whose coordinator
+# finishes the step, checkpoints and stops the peers, so that no step is lost (resubmit to continue).
+# See docs/cluster.md, "Slurm".
 #
 # Environment: COTEACH_PYTHON (default python3: the interpreter coteach is installed in; torchrun is
 # run as `$COTEACH_PYTHON -m torch.distributed.run`), COTEACH_MAX_RESTARTS (torchrun --max-restarts,
@@ -20,6 +23,7 @@
 #SBATCH --ntasks-per-node=1
 #SBATCH --cpus-per-task=3
 #SBATCH --requeue
+#SBATCH --signal=TERM@120
 #SBATCH --output=coteach-%j.out
 set -euo pipefail
 if [ "$#" -lt 3 ]; then

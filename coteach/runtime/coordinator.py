@@ -27,9 +27,7 @@ from __future__ import annotations
 import collections
 import json
 import math
-import signal
 import statistics
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,11 +41,12 @@ from coteach.runtime.checkpoint import (CheckpointError, Manifest, PeerFile, com
 from coteach.runtime.device import DeviceMismatch, refusal
 from coteach.runtime.events import EventKind, RunEvent
 from coteach.runtime.local import RunObserver, RunResult, check_manifest, resume_step
-from coteach.runtime.metrics import MetricsLog, nonfinite_names, reserved_names
+from coteach.runtime.metrics import MetricsLog, json_safe, nonfinite_names, reserved_names
 from coteach.runtime.run_config import RunConfig
 from coteach.runtime.sampler import StepInputs, StepSource
 from coteach.runtime.schedule import StepPlan, plan_step
 from coteach.runtime.steps import PeerOutcome, newest_commit, run_steps
+from coteach.runtime.stop_signals import GracefulStop, signal_name
 from coteach.runtime.sockets import CurveKeys, coordinator_socket, telemetry_pub
 from coteach.runtime.task import Task
 from coteach.runtime.topology import mean_maps, teachers
@@ -55,6 +54,8 @@ from coteach.runtime.topology import mean_maps, teachers
 
 #: The telemetry message format (``"v"`` of every message; launcher/telemetry.py documents it).
 TELEMETRY_VERSION = 2
+#: The topic of every telemetry message (the first frame; monitors subscribe to it).
+TELEMETRY_TOPIC = b"telemetry"
 #: At most one REJECT per unknown routing id per this many seconds (or half the heartbeat interval, if
 #: shorter: a peer told to retry HELLOs again after one interval); the rest are dropped silently.
 REJECT_IVL_S = 1.0
@@ -158,6 +159,7 @@ class Coordinator:
         self.last_refusal: str | None = None  # why the last HELLO of a would-be member was refused (device)
         self.step_times: collections.deque[float] = collections.deque(maxlen=20)
         self._stop_requested = False
+        self.leaving_signal: int | None = None  # a member's LEAVE: the signal it reported
         self._last_ping = 0.0
         self._ping_seq = 0
         self.relay_s: collections.deque[float] = collections.deque(maxlen=100)
@@ -170,6 +172,14 @@ class Coordinator:
         self._stop_requested = True
 
     def train(self, steps: int | None = None, resume: bool = False) -> RunResult:
+        """Train until ``steps`` more steps are done (default: to the end of the schedule); SIGINT and
+        SIGTERM, and a member's LEAVE, stop it after the step in progress with a checkpoint."""
+        with GracefulStop(lambda _: self.request_stop()) as stop:  # SIGTERM = Ctrl-C (stop_signals.py)
+            result = self._train(steps, resume)
+        result.stop_signal = stop.signum if stop.signum is not None else self.leaving_signal
+        return result
+
+    def _train(self, steps: int | None, resume: bool) -> RunResult:
         start = resume_step(self.run_dir, self.task.name, self._hashes(), self.run.runtime.topology,
                             self.n) if resume else 0
         total = self.run.schedule.total_steps
@@ -178,9 +188,6 @@ class Coordinator:
         result = RunResult(steps_done=start)
         restarts = 0
         restore_from: int | None = start if resume and start else None
-        previous = None
-        if threading.current_thread() is threading.main_thread():
-            previous = signal.signal(signal.SIGINT, lambda *_: self.request_stop())
         t_run = time.perf_counter()
         self.observer.on_start(start, end)
         try:
@@ -234,8 +241,6 @@ class Coordinator:
                     if self.supervisor is not None:
                         self.supervisor.restart_all()
         finally:
-            if previous is not None:
-                signal.signal(signal.SIGINT, previous)
             log.close()
             result.wall_s = time.perf_counter() - t_run
             result.rejected = dict(self.rejected)
@@ -450,6 +455,13 @@ class Coordinator:
             return
         if msg.kind == protocol.ERROR:
             raise PeerFault(slot.rank, step, f"raised {protocol.printable(msg.fields['message'], 500)}")
+        if msg.kind == protocol.LEAVE:  # preempted or Ctrl-C'd: the run stops as on the coordinator's own signal
+            if self.leaving_signal is None:
+                self.leaving_signal = msg.fields["signal"]
+                self.observer.on_event(RunEvent.of(EventKind.PEER_LEAVING, peer=slot.rank, step=max(step, 0),
+                                                   signal=signal_name(msg.fields["signal"])))
+            self.request_stop()
+            return
         if not protocol.is_current(msg, self.incarnation, step):
             self.rejected["stale"] += 1  # another incarnation, or a step that is not this one
             return
@@ -541,7 +553,8 @@ class Coordinator:
         body = {"v": TELEMETRY_VERSION, "run_id": self.run_id, "step": step, "wall_s": wall, "relay_s": relay,
                 "incarnation": self.incarnation, "rejected": dict(self.rejected), "records": records}
         try:
-            self.pub.send_multipart([b"telemetry", json.dumps(body).encode()], flags=zmq.NOBLOCK)
+            self.pub.send_multipart([TELEMETRY_TOPIC, json.dumps(json_safe(body), allow_nan=False).encode()],
+                                    flags=zmq.NOBLOCK)
         except zmq.ZMQError:
             pass
 

@@ -51,6 +51,7 @@ class EventKind(str, enum.Enum):
     RESTART = "restart"
     INTERRUPTED_JOINING = "interrupted_joining"
     INTERRUPTED = "interrupted"
+    PEER_LEAVING = "peer_leaving"
     NONFINITE_LOSSES = "nonfinite_losses"
     # checkpoints
     NO_CHECKPOINT = "no_checkpoint"
@@ -146,6 +147,7 @@ SPECS: Mapping[EventKind, Spec] = MappingProxyType({
     _K.RESTART: _spec(step=True, restarts="int", max_restarts="int", incarnation="int"),
     _K.INTERRUPTED_JOINING: _spec(joined="int", peers="int"),
     _K.INTERRUPTED: _spec(step=True),
+    _K.PEER_LEAVING: _spec(peer=True, step=True, signal="str"),
     _K.NONFINITE_LOSSES: _spec(peer=True, step=True, names="strs"),
     _K.NO_CHECKPOINT: _spec(step=True, optional=("losses",), peers="ints", losses="str_lists"),
     _K.CHECKPOINT: _spec(step=True, path="str"),
@@ -289,6 +291,8 @@ _TEXT: Mapping[EventKind, Callable[[RunEvent], str]] = MappingProxyType({
     _K.INTERRUPTED_JOINING: lambda e: (f"interrupted while waiting for peers to join ({e.fields['joined']} of "
                                       f"{e.fields['peers']} had joined)"),
     _K.INTERRUPTED: lambda e: f"interrupted: checkpointing step {e.step}",
+    _K.PEER_LEAVING: lambda e: (f"peer {e.peer} was sent {e.fields['signal']} at step {e.step}: the run stops "
+                                f"after this step, with a checkpoint"),
     _K.NONFINITE_LOSSES: lambda e: (f"peer {e.peer} reports non-finite {', '.join(e.fields['names'])} at step "
                                    f"{e.step} (diverged?); no checkpoint is committed while it does"),
     _K.NO_CHECKPOINT: _no_checkpoint,

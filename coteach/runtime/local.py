@@ -11,8 +11,6 @@ The step loop is the one both runtimes run (coteach/runtime/steps.py); this runt
 """
 from __future__ import annotations
 
-import signal
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +27,7 @@ from coteach.runtime.run_config import RunConfig, peer_seed
 from coteach.runtime.sampler import StepInputs, StepSource
 from coteach.runtime.schedule import StepPlan
 from coteach.runtime.steps import PeerOutcome, newest_commit, run_steps
+from coteach.runtime.stop_signals import GracefulStop
 from coteach.runtime.task import Task, TaskPeer
 from coteach.runtime.topology import route
 from coteach.runtime.warm_start import shipped_networks_of, warm_start
@@ -42,6 +41,7 @@ class RunResult:
     final: list[dict] = field(default_factory=list)  # last record per peer
     checkpoint: Path | None = None
     interrupted: bool = False
+    stop_signal: int | None = None  # the signal that stopped it (SIGINT, SIGTERM; a member's, reported)
     wall_s: float = 0.0
     rejected: dict[str, int] = field(default_factory=dict)  # invalid messages dropped, by code
 
@@ -154,17 +154,15 @@ class LocalRuntime:
         self.observer.on_start(start, end)
         result = RunResult(steps_done=start)
         t_run = time.perf_counter()
-        previous = None
-        if threading.current_thread() is threading.main_thread():
-            previous = signal.signal(signal.SIGINT, lambda *_: self.request_stop())
+        stop = GracefulStop(lambda _: self.request_stop())  # SIGTERM = Ctrl-C (coteach/runtime/stop_signals.py)
         try:
-            run_steps(_InProcessSteps(self), self.source, self.run.schedule, start, end,
-                      checkpoint_every=self.run.runtime.checkpoint_every, log=log, observer=self.observer,
-                      progress=result, stop_requested=lambda: self._stop_requested, prefetch=False)
-            result.checkpoint = self.checkpoint(result.steps_done)
+            with stop:
+                run_steps(_InProcessSteps(self), self.source, self.run.schedule, start, end,
+                          checkpoint_every=self.run.runtime.checkpoint_every, log=log, observer=self.observer,
+                          progress=result, stop_requested=lambda: self._stop_requested, prefetch=False)
+                result.checkpoint = self.checkpoint(result.steps_done)
         finally:
-            if previous is not None:
-                signal.signal(signal.SIGINT, previous)
+            result.stop_signal = stop.signum
             log.close()
             result.wall_s = time.perf_counter() - t_run
         return result

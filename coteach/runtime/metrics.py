@@ -2,8 +2,10 @@
 
 Keys: ``step``, ``epoch``, ``peer``, ``R``, ``lambda2``, ``lr``, ``step_time_s`` (the runtime's own:
 :data:`RECORD_KEYS`, which a task's scalars may not use), and every scalar the task's ``learn``
-returned (``loss``, ``loss_ph``, ``loss_sm``, ``loss_ss``, statistics...); a scalar that is not finite
-is written as null. A resume tolerates a torn last line (a crash in the middle of a write).
+returned (``loss``, ``loss_ph``, ``loss_sm``, ``loss_ss``, statistics...). A number that is not finite
+(a diverged loss, a step time that overflowed) is written as null, never as ``NaN`` or ``Infinity``: those are
+not JSON, and a strict reader (``coteach monitor``, which gets the same records over telemetry) refuses the
+whole line (:func:`json_safe`). A resume tolerates a torn last line (a crash in the middle of a write).
 """
 from __future__ import annotations
 
@@ -38,6 +40,18 @@ def nonfinite_names(scalars: Mapping[str, Any]) -> list[str]:
     return sorted(out)
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` with every float that is not finite replaced by None, inside dicts, lists and tuples too
+    (``json.dumps`` would write ``NaN`` / ``Infinity``, which no strict JSON reader accepts)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, Mapping):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
 def step_record(plan: StepPlan, peer: int, scalars: Mapping[str, float], step_time_s: float,
                 **extra: float) -> dict[str, Any]:
     clash = reserved_names(scalars)
@@ -45,10 +59,10 @@ def step_record(plan: StepPlan, peer: int, scalars: Mapping[str, float], step_ti
         raise ValueError(f"peer {peer}'s scalars use the runtime's record key(s) {clash}")
     rec: dict[str, Any] = {"step": plan.step, "epoch": plan.epoch, "peer": peer,
                            "R": plan.R, "lambda2": plan.lambda2, "lr": plan.lr,
-                           "step_time_s": round(step_time_s, 6)}
+                           "step_time_s": round(step_time_s, 6) if math.isfinite(step_time_s) else None}
     for k, v in scalars.items():
         rec[k] = float(v) if math.isfinite(float(v)) else None
-    rec.update(extra)
+    rec.update(json_safe(dict(extra)))
     return rec
 
 
@@ -60,18 +74,22 @@ class MetricsLog:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if resume_step is not None and self.path.exists():
             kept = [r for r in read_metrics(self.path) if isinstance(r["step"], int) and r["step"] < resume_step]
-            atomic_write(self.path, "".join(json.dumps(r) + "\n" for r in kept).encode("utf-8"))
+            atomic_write(self.path, "".join(_line(r) for r in kept).encode("utf-8"))
         elif resume_step is None:
             self.path.write_text("", encoding="utf-8")
         self._fh = open(self.path, "a", encoding="utf-8")
 
     def write(self, records: Iterable[Mapping[str, Any]]) -> None:
         for r in records:
-            self._fh.write(json.dumps(r) + "\n")
+            self._fh.write(_line(r))
         self._fh.flush()
 
     def close(self) -> None:
         self._fh.close()
+
+
+def _line(record: Mapping[str, Any]) -> str:
+    return json.dumps(json_safe(record), allow_nan=False) + "\n"
 
 
 class MetricsError(ValueError):

@@ -11,9 +11,10 @@ Life of a peer (Paranoid-Pirate style: an explicit loop, explicit timeouts)::
            STOP -> exit 0
     exit status: 0 stopped by the coordinator (run over, or a restart), 2 rejected, 3 coordinator
     unreachable or silent, 4 protocol (max_bad_messages invalid messages, or out of order), 1 an
-    error of the peer's own (reported to the coordinator as ERROR first), 130 interrupted (Ctrl-C:
-    see run_peer); with PeerOptions.unfinished_stop_fails (a gang under torchrun, launcher/elastic.py)
-    5 when STOPped before the run finished, so that the gang fails and torchrun restarts it
+    error of the peer's own (reported to the coordinator as ERROR first), 130 / 143 interrupted
+    (SIGINT / SIGTERM: see run_peer); with PeerOptions.unfinished_stop_fails (a gang under torchrun,
+    launcher/elastic.py) 5 when STOPped before the run finished, so that the gang fails and torchrun
+    restarts it
     a heartbeat thread sends PING on its own socket every heartbeat_ivl_s, so a stopped or
     unreachable peer is seen by the coordinator; a coordinator silent for heartbeat_timeout_s
     (while this peer waits) makes the peer exit: nothing is left behind on any host.
@@ -44,12 +45,13 @@ from coteach.runtime.device import offered_device, peer_device
 from coteach.runtime.run_config import RunConfig, peer_seed
 from coteach.runtime.schedule import plan_step
 from coteach.runtime.sockets import CurveKeys, peer_socket
+from coteach.runtime.stop_signals import STOP_SIGNALS, exit_status, signal_name
 from coteach.runtime.task import ArraySpec, Task, TaskPeer
 from coteach.runtime.warm_start import shipped_networks_of, warm_start
 
 TaskBuilder = Callable[[str], tuple[Task, RunConfig]]
 
-EXIT_OK, EXIT_REJECTED, EXIT_COORDINATOR_LOST, EXIT_PROTOCOL, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
+EXIT_OK, EXIT_REJECTED, EXIT_COORDINATOR_LOST, EXIT_PROTOCOL = 0, 2, 3, 4
 #: With ``PeerOptions.unfinished_stop_fails`` (a gang under torchrun): STOPped before the run finished
 #: (a fault, a failed start), so that the gang ends with a failure and torchrun restarts it.
 EXIT_STOPPED_UNFINISHED = 5
@@ -164,7 +166,8 @@ class PeerProcess:
         self.rank = -1
         self.faults: dict[tuple[int, int, str], str] = {}
         self._poison: str | None = None  # a nan / nanloss drill for the step in progress
-        self.interrupted = False  # a member's first Ctrl-C: it leaves with the coordinator's STOP
+        self.interrupted: int | None = None  # a member's first SIGINT/SIGTERM: it leaves with the run's STOP
+        self.leave_pending = False  # ... after telling the coordinator (LEAVE), from the main loop
 
     # -- receiving ------------------------------------------------------------------------------
     def _recv(self, timeout_s: float) -> protocol.Message:
@@ -172,7 +175,12 @@ class PeerProcess:
         deadline = time.monotonic() + timeout_s
         while True:
             left = deadline - time.monotonic()
-            if left <= 0 or not self.sock.poll(int(left * 1000)):
+            if self.leave_pending:  # a signal arrived: the coordinator checkpoints after this step, then STOPs
+                self.leave_pending = False
+                protocol.send(self.sock, protocol.leave(self.incarnation, -1, self.interrupted or signal.SIGINT))
+            if left <= 0 or not self.sock.poll(int(min(left, 0.5) * 1000)):
+                if time.monotonic() < deadline:
+                    continue
                 raise CoordinatorLost(f"no message from the coordinator for {timeout_s:.1f} s")
             try:
                 msg = protocol.recv(self.sock, allowed_kinds=protocol.COORD_TO_PEER)
@@ -212,11 +220,11 @@ class PeerProcess:
             msg = self._recv(max(self.opts.heartbeat_timeout_s, deadline - time.monotonic()))
             if msg.kind != protocol.REJECT or not msg.fields["retryable"] or time.monotonic() >= deadline:
                 break
-            print(f"coteach peer: not admitted yet ({msg.fields['reason']}); trying again", file=sys.stderr,
+            print(f"coteach peer: not admitted yet ({_reason(msg)}); trying again", file=sys.stderr,
                   flush=True)
             time.sleep(min(1.0, self.opts.heartbeat_ivl_s))
         if msg.kind == protocol.REJECT:
-            raise SystemExit(self._fail(EXIT_REJECTED, f"rejected by the coordinator: {msg.fields['reason']}"))
+            raise SystemExit(self._fail(EXIT_REJECTED, f"rejected by the coordinator: {_reason(msg)}"))
         if msg.kind != protocol.WELCOME:
             raise SystemExit(self._fail(EXIT_PROTOCOL, f"expected WELCOME, got {msg.kind}"))
         self.rank = msg.fields["rank"]
@@ -310,10 +318,10 @@ class PeerProcess:
                                                {"teach_s": t1 - t0, "wait_s": t2 - t1, "learn_s": t3 - t2}))
 
     def _stopped(self, msg: protocol.Message) -> int:
-        print(f"coteach peer {self.rank}: {protocol.STOPPED_LINE} ({msg.fields['reason']})", file=sys.stderr,
+        print(f"coteach peer {self.rank}: {protocol.STOPPED_LINE} ({_reason(msg)})", file=sys.stderr,
               flush=True)
         if self.interrupted:
-            return EXIT_INTERRUPTED
+            return exit_status(self.interrupted)
         if self.opts.unfinished_stop_fails and msg.fields["reason"] != protocol.STOP_FINISHED:
             return EXIT_STOPPED_UNFINISHED
         return EXIT_OK
@@ -367,27 +375,37 @@ class PeerProcess:
         self.ctx.term()
 
 
+def _reason(msg: protocol.Message) -> str:
+    """A REJECT's or STOP's reason, safe to print: it is the coordinator's (or whoever answers at its address)."""
+    return protocol.printable(msg.fields["reason"], protocol.MAX_REASON_BYTES)
+
+
 def run_peer(opts: PeerOptions, build: TaskBuilder) -> int:
     """Entry point of a peer process; returns its exit status.
 
-    Ctrl-C (SIGINT) ends a peer with status 130: at once while it is joining; a member (which may share
-    the terminal of its coordinator, which then finishes the step, checkpoints and STOPs it) keeps
-    serving until the coordinator's STOP, and a second Ctrl-C makes it leave at once, reporting ERROR
+    SIGTERM is Ctrl-C (SIGINT) here, as everywhere (coteach/runtime/stop_signals.py); either ends a peer
+    with status 128 + the signal (130, 143): at once while it is joining; a member tells the coordinator
+    (LEAVE), which finishes the step, checkpoints and STOPs every peer, and keeps serving until that
+    STOP (so a preempted worker loses no step); a second signal makes it leave at once, reporting ERROR
     first so that the coordinator faults it without waiting for its heartbeats. The peers that
     ``coteach launch`` starts run in process groups of their own (coteach/runtime/supervisor.py): a
     Ctrl-C on the launcher's terminal reaches only the launcher."""
     proc = PeerProcess(opts, build)
+    signalled: list[int] = []
 
-    def on_sigint(signum, frame) -> None:
+    def on_signal(signum, frame) -> None:
+        signalled.append(signum)
         if proc.rank < 0 or proc.interrupted:
             raise KeyboardInterrupt
-        proc.interrupted = True
-        os.write(2, f"coteach peer {proc.rank}: interrupted: leaving when the coordinator stops the run "
-                    f"(Ctrl-C again to leave now)\n".encode())
+        proc.interrupted = signum
+        proc.leave_pending = True
+        name = signal_name(signum)
+        os.write(2, f"coteach peer {proc.rank}: {name}: the run stops after this step, with a checkpoint "
+                    f"({name} again to leave now)\n".encode())
 
-    previous = None
+    previous: dict[int, object] = {}
     if threading.current_thread() is threading.main_thread():
-        previous = signal.signal(signal.SIGINT, on_sigint)
+        previous = {sig: signal.signal(sig, on_signal) for sig in STOP_SIGNALS}
     try:
         proc.join()
         return proc.serve()
@@ -406,13 +424,14 @@ def run_peer(opts: PeerOptions, build: TaskBuilder) -> int:
     except SystemExit as exc:
         return int(exc.code or 0)
     except KeyboardInterrupt:
+        signum = signalled[-1] if signalled else signal.SIGINT
         if proc.rank >= 0:  # a member: the coordinator faults it now instead of after its heartbeats
             try:
-                protocol.send(proc.sock, protocol.error(proc.incarnation, -1, "interrupted (SIGINT)"))
+                protocol.send(proc.sock, protocol.error(proc.incarnation, -1, f"interrupted ({signal_name(signum)})"))
                 time.sleep(0.2)
             except (Exception, KeyboardInterrupt):  # noqa: BLE001 - best effort
                 pass
-        return proc._fail(EXIT_INTERRUPTED, "interrupted (SIGINT)")
+        return proc._fail(exit_status(signum), f"interrupted ({signal_name(signum)})")
     except Exception as exc:  # report the peer's own failure to the coordinator, then exit
         try:
             protocol.send(proc.sock, protocol.error(proc.incarnation, -1, f"{type(exc).__name__}: {exc}"))
@@ -422,5 +441,5 @@ def run_peer(opts: PeerOptions, build: TaskBuilder) -> int:
         raise
     finally:
         proc.close()
-        if previous is not None:  # a caller in the same process (a test, an embedding) gets its Ctrl-C back
-            signal.signal(signal.SIGINT, previous)
+        for sig, handler in previous.items():  # a caller in the same process (a test, an embedding) gets
+            signal.signal(sig, handler)  # type: ignore[arg-type]  # its handlers back

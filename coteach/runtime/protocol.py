@@ -47,6 +47,9 @@ RESTORE    coord -> peer incarnation:int, step:int, path:str, sha256:sha        
 PING/PONG  either way    seq:int (application heartbeat, optional)                   --
 STOP       coord -> peer reason:str                                                  --
 ERROR      peer -> coord incarnation:int, step:int (-1: outside a step), message:str --
+LEAVE      peer -> coord incarnation:int, step:int (-1: outside a step), signal:int  --
+                         (a member was told to stop: SIGTERM or SIGINT; the run stops
+                         after the step with a checkpoint, as on the coordinator's own)
 =========  ============  ==========================================================  ===========
 
 ``sha`` is a lower-case 64-digit sha256 hex string. In :class:`Message` the WELCOME's config frame
@@ -108,6 +111,7 @@ from __future__ import annotations
 import hashlib
 import math
 import re
+import unicodedata
 from dataclasses import dataclass, field
 from importlib import metadata
 from typing import Any, Iterable, Mapping, Sequence
@@ -121,7 +125,7 @@ from coteach.runtime.task import ArraySpec
 # --------------------------------------------------------------------------------------------------
 # Constants and limits
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2  # 2: LEAVE
 
 MAX_HEADER_BYTES = 4096
 MAX_ARRAYS = 64                      # arrays in one message
@@ -165,9 +169,10 @@ PING = "PING"
 PONG = "PONG"
 STOP = "STOP"
 ERROR = "ERROR"
+LEAVE = "LEAVE"
 
 #: Kinds a coordinator accepts from peers, and kinds a peer accepts from the coordinator.
-PEER_TO_COORD = frozenset({HELLO, MAPS, DONE, ACK, ERROR, PING, PONG})
+PEER_TO_COORD = frozenset({HELLO, MAPS, DONE, ACK, ERROR, LEAVE, PING, PONG})
 COORD_TO_PEER = frozenset({WELCOME, REJECT, STEP, TEACH, CKPT, RESTORE, STOP, PING, PONG})
 
 #: Kinds whose messages carry arrays (frames 1..n).
@@ -397,6 +402,7 @@ SCHEMAS: dict[str, dict[str, _Field]] = {
         "step": _Int(-1, 2**62),
         "message": _Str(MAX_ERROR_BYTES, what="a string"),
     },
+    LEAVE: {"incarnation": _INCARNATION, "step": _Int(-1, 2**62), "signal": _Int(1, 64)},
 }
 
 KINDS = frozenset(SCHEMAS)
@@ -690,15 +696,25 @@ def decode_stranger(frames: Sequence[Any]) -> Message:
     return decode(frames, allowed_kinds=(HELLO,))
 
 
-_UNPRINTABLE = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f\u2028\u2029\u202a-\u202e\u2066-\u2069]")
+#: The unicode categories :func:`printable` escapes: controls (C0, C1: terminal escapes, carriage returns),
+#: format characters (bidi overrides and isolates U+202A-U+202E, U+2066-U+2069, marks, zero widths, BOM),
+#: surrogates (unprintable: a lone one makes ``print`` raise), line and paragraph separators (U+2028, U+2029).
+_UNPRINTABLE = frozenset({"Cc", "Cf", "Cs", "Zl", "Zp"})
+
+
+def _escape(ch: str) -> str:
+    code = ord(ch)
+    return f"\\x{code:02x}" if code < 0x100 else f"\\u{code:04x}" if code < 0x10000 else f"\\U{code:08x}"
 
 
 def printable(text: str, limit: int = MAX_ERROR_BYTES) -> str:
-    """Text from the wire made safe to print: control characters (terminal escapes, carriage returns,
-    bidi overrides) shown as ``\\xNN``, newlines and tabs as spaces, at most ``limit`` characters."""
+    """Text from elsewhere (the wire, a file name) made safe to print on a terminal or in a log: every
+    character of :data:`_UNPRINTABLE`'s categories shown as ``\\xNN`` / ``\\uNNNN``, newlines and tabs as
+    spaces, at most ``limit`` characters. The one rule of the project: the console, the monitor and the
+    launcher's commands use it too."""
     text = str(text).replace("\n", " ").replace("\t", " ")
-    text = _UNPRINTABLE.sub(lambda m: f"\\x{ord(m.group()):02x}" if ord(m.group()) < 256
-                            else f"\\u{ord(m.group()):04x}", text)
+    if not text.isprintable():  # the common case (plain text) costs one C-level scan
+        text = "".join(_escape(c) if unicodedata.category(c) in _UNPRINTABLE else c for c in text)
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
@@ -820,6 +836,11 @@ STOPPED_LINE = "stopped by the coordinator"
 
 def stop(reason: str) -> list[bytes | memoryview]:
     return encode(STOP, dict(reason=_truncate(reason, MAX_REASON_BYTES)))
+
+
+def leave(incarnation: int, step: int, signum: int) -> list[bytes | memoryview]:
+    """LEAVE: a member was sent ``signum`` (SIGTERM, SIGINT) and asks the run to stop after this step."""
+    return encode(LEAVE, dict(incarnation=incarnation, step=step, signal=int(signum)))
 
 
 def error(incarnation: int, step: int, message: str) -> list[bytes | memoryview]:

@@ -38,6 +38,7 @@ from __future__ import annotations
 import ipaddress
 import os
 import socket as pysocket
+import stat
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -154,10 +155,33 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
+def is_private_ipc(path: str) -> bool:
+    """Whether an ipc socket at ``path`` lies inside a private folder: one of the folders it is in (links
+    resolved, as the kernel resolves them) is owned by this user and has no group or other access, as
+    :func:`private_ipc_dir` makes it, so that no other user of this host can reach the socket. An
+    abstract socket (``@name``) has no folder: anyone on this host can connect to it."""
+    if not path or path.startswith("@"):
+        return False
+    folder = Path(os.path.realpath(os.path.dirname(os.path.abspath(path))))
+    for candidate in (folder, *folder.parents):
+        try:
+            st = os.stat(candidate)
+        except FileNotFoundError:  # not made yet: what matters is the folder it will be made in
+            continue
+        except OSError:
+            return False
+        if stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid() and st.st_mode & 0o077 == 0:
+            return True
+    return False
+
+
 def is_loopback(endpoint: str) -> bool:
-    """Whether ``endpoint`` is reachable from this host only (ipc, inproc, or tcp on a loopback address)."""
+    """Whether ``endpoint`` is private to this host: inproc, tcp on a loopback address, or ipc inside a
+    private folder (:func:`is_private_ipc`; an ipc socket elsewhere, /tmp/x.sock, is anyone's on this host)."""
+    if endpoint.startswith("ipc://"):
+        return is_private_ipc(endpoint[len("ipc://"):])
     if not endpoint.startswith("tcp://"):
-        return endpoint.startswith(("ipc://", "inproc://"))
+        return endpoint.startswith("inproc://")
     host = endpoint[len("tcp://"):].rsplit(":", 1)[0].strip("[]")
     if ";" in host:  # tcp://SOURCE;DEST: the bound side is the last
         host = host.rsplit(";", 1)[1]

@@ -186,6 +186,74 @@ def test_rank_auto_takes_the_first_free_lock(tmp_path):
     assert option(dry(tmp_path, "worker", **env), "--rank") == "0"  # released with their holder
 
 
+def test_links_in_the_rank_folder_are_never_followed(tmp_path):
+    """Root would otherwise create (O_CREAT) or open wherever a planted link points."""
+    entry = module()
+    target = tmp_path / "elsewhere"
+    target.mkdir()
+    ranks = tmp_path / "ranks"
+    ranks.mkdir()
+    (ranks / "rank0.lock").symlink_to(target / "made-by-root")
+    with pytest.raises(entry.EntryError, match=r"rank0.lock: a symbolic link, not a lock file; remove it"):
+        entry.claim_rank(str(ranks), 2)
+    linked = tmp_path / "linked-ranks"
+    linked.symlink_to(target, target_is_directory=True)
+    with pytest.raises(entry.EntryError, match=r"COTEACH_RANK_DIR=.*linked-ranks: a symbolic link; set COTEACH_RANK"):
+        entry.claim_rank(str(linked), 2)
+    assert list(target.iterdir()) == []  # nothing made through either link
+    fifo = tmp_path / "fifo-ranks"
+    fifo.mkdir()
+    os.mkfifo(fifo / "rank0.lock")
+    with pytest.raises(entry.EntryError, match="rank0.lock: not a plain file"):
+        entry.claim_rank(str(fifo), 2)  # and never blocks on it
+    assert "a symbolic link" in error(tmp_path, "worker", COTEACH_RANK="auto", COTEACH_PEERS="2",
+                                      COTEACH_RANK_DIR=str(linked))  # one line from the entrypoint
+
+
+def test_folders_and_staged_keys_are_handed_over_without_following_links(tmp_path, monkeypatch):
+    entry = module()
+    me = pwd.getpwuid(os.getuid())
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    linked = tmp_path / "run-link"
+    linked.symlink_to(outside, target_is_directory=True)
+    with pytest.raises(entry.EntryError, match=r"COTEACH_RUN_DIR=.*run-link: a symbolic link"):
+        entry._hand_over({"COTEACH_RUN_DIR": linked}, me)
+    entry._hand_over({"COTEACH_RUN_DIR": tmp_path / "fresh" / "run"}, me)
+    assert (tmp_path / "fresh" / "run").is_dir()
+    staged = tmp_path / "staged"
+    (staged / "allowed").mkdir(parents=True)
+    (staged / "coordinator.key").write_text("k")
+    (staged / "allowed" / "peer0.key").symlink_to(outside / "secret")
+    (staged / "linked").symlink_to(outside, target_is_directory=True)
+    calls: list[tuple[str, bool]] = []
+    chown = os.chown
+
+    def recorded(path, uid, gid, *, follow_symlinks=True):
+        calls.append((os.path.basename(path), follow_symlinks))
+        chown(path, uid, gid, follow_symlinks=follow_symlinks)
+
+    monkeypatch.setattr(os, "chown", recorded)
+    entry._chown_tree(staged, me)
+    assert sorted(calls) == sorted((name, False) for name in ("staged", "allowed", "coordinator.key", "peer0.key",
+                                                               "linked"))
+
+
+@pytest.mark.skipif(os.getuid() != 0, reason="switching to another user needs root")
+def test_a_root_entrypoint_claims_its_rank_as_the_user(tmp_path):
+    entry = module()
+    nobody = pwd.getpwnam("nobody")
+    shared = Path(tempfile.mkdtemp(dir="/tmp"))  # a folder nobody can reach (tmp_path's parents are 0700)
+    try:
+        os.chmod(shared, 0o755)
+        rank, fd = entry.claim_rank(str(shared / "ranks"), 2, nobody)
+        os.close(fd)
+        assert rank == 0 and os.geteuid() == 0 and os.getegid() == 0  # root's back
+        assert {(shared / "ranks").stat().st_uid, (shared / "ranks" / "rank0.lock").stat().st_uid} == {nobody.pw_uid}
+    finally:
+        shutil.rmtree(shared)
+
+
 @pytest.mark.parametrize("role, variables, says", [
     ("coordinator", dict(COTEACH_PEERS="two"), "COTEACH_PEERS='two': expected a whole number"),
     ("coordinator", dict(COTEACH_PEERS="0"), "COTEACH_PEERS='0': expected at least 1"),

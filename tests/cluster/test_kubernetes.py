@@ -89,6 +89,15 @@ def test_the_peers_are_an_indexed_job_of_coteach_peers_pods():
     assert "COTEACH_RANK" not in env(PEERS)  # the rank is JOB_COMPLETION_INDEX
 
 
+def test_every_pod_s_grace_period_covers_a_step_and_a_checkpoint():
+    """SIGTERM (an eviction, a deleted Job) is Ctrl-C: the step finishes and is checkpointed before the
+    kubelet's SIGKILL; an evicted peer asks the coordinator for that checkpoint (LEAVE), so both Jobs get
+    as long as the coordinator's own (the toy's steps take milliseconds, the flow model's up to 12 s on a
+    CPU core with self-supervision, a checkpoint a second)."""
+    for name in (COORD, PEERS):
+        assert job(name)["spec"]["template"]["spec"]["terminationGracePeriodSeconds"] >= 120
+
+
 def test_volumes_the_run_folder_on_the_claim_and_the_keys_from_secrets():
     run = mounts(COORD)[env(COORD)["COTEACH_RUN_DIR"]]
     assert run["persistentVolumeClaim"]["claimName"] == "coteach-run"

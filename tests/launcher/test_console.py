@@ -2,20 +2,26 @@
 test publisher."""
 from __future__ import annotations
 
+import dataclasses
+import io
 import json
 import os
 import threading
 import time
+import unicodedata
 from pathlib import Path
 
 import pytest
 import zmq
 from rich.console import Console
 
+from coteach.runtime import protocol
 from coteach.runtime.events import EventKind, RunEvent, fit
+from coteach.runtime.metrics import step_record
+from coteach.runtime.run_config import RuntimeConfig
 from coteach.runtime.schedule import StepPlan
-from launcher.console import ConsoleState, cores_of, hostname, render
-from launcher.telemetry import MAX_BYTES, TOPIC, TelemetryPublisher, apply, parse_message
+from launcher.console import ConsoleState, LiveConsole, cores_of, hostname, render
+from launcher.telemetry import MAX_BYTES, MAX_PEERS, MAX_TIME, TOPIC, TelemetryPublisher, apply, parse_message
 
 ROOT = Path(__file__).resolve().parents[2]
 HEADER = {"run_dir": "runs/demo-1", "run_id": "abc123", "task": "flow", "config": "configs/demo.yaml",
@@ -72,7 +78,7 @@ def test_console_statuses_follow_faults_and_untrusted_text_is_shown_literally():
     text = text_of(state)
     rows = {line.split()[0]: line for line in text.splitlines() if line.split()[:1] in (["0"], ["1"], ["2"])}
     assert "fault" in rows["1"] and "restarting" in rows["0"] and "1 rejected" in rows["2"]
-    assert "[bold]size[/bold]: ?[31mred?" in text  # markup not interpreted, control characters replaced
+    assert "[bold]size[/bold]: \\x1b[31mred\\x07" in text  # markup not interpreted, control characters escaped
     assert "status restarting" in text and "incarnation 1" in text
     assert "fault: peer 1 at step 5: process exited with status -9" in text
 
@@ -206,12 +212,12 @@ def test_valid_telemetry_is_cleaned_and_applied():
     assert msg is not None and msg["type"] == "step" and msg["records"][0]["loss"] is None
     ev = parse_message(event_frames(GOOD_EVENT))
     assert ev is not None and ev["event"] == RunEvent.of(EventKind.MESSAGE_REJECTED, peer=1, code="size",
-                                                         detail="a?[2Jb")
+                                                         detail="a\\x1b[2Jb")
     state = ConsoleState(read_cores=False)
     apply(state, msg)
     apply(state, ev)
     assert state.steps_done == 5 and state.rejected == {"stale": 2}
-    assert state.events[-1].text == "rejected a message from peer 1 (size: a?[2Jb)"
+    assert state.events[-1].text == "rejected a message from peer 1 (size: a\\x1b[2Jb)"
     assert state.peers[1].rejected == 1  # the record, not its text, counts it
 
 
@@ -319,3 +325,126 @@ def test_a_bad_telemetry_address_is_one_line_and_leaves_no_run_folder(tmp_path, 
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "runtime.telemetry_bind: cannot bind 'bogus'" in err[0]
     assert not run.exists()
+
+
+# ------------------------------------------------------------------------------------------ hostile telemetry
+#: What a hostile publisher puts in every text: rich markup, terminal escapes, bidi overrides and isolates,
+#: line separators, other format characters, a lone surrogate.
+MARKUP = "[/x][bold]"
+HOSTILE = MARKUP + "\x1b[2J\x07\r\u202e\u2066\u2028\u2029\u200f\ufeff\x9b\udc80"
+
+
+def unsafe(text: str) -> set[str]:
+    """The characters of ``text`` that must never reach a terminal (newlines aside)."""
+    return {c for c in text if c != "\n" and unicodedata.category(c) in ("Cc", "Cf", "Cs", "Zl", "Zp")}
+
+
+def hostile_frames() -> list[list[bytes]]:
+    bad = HOSTILE
+    event = {"kind": "peer_refused", "peer": None, "step": None, "fields": {"host": bad, "reason": bad, "count": 9}}
+    warning = {"kind": "warning", "peer": None, "step": None, "fields": {"category": bad, "message": bad, "where": bad}}
+    joined = {"kind": "peer_joined", "peer": 1, "step": None, "fields": {"pid": 2**53, "host": bad}}
+    run = {"v": 2, "type": "run", "run_id": "abc123", "header": {**HEADER, "run_dir": bad, "config": bad, "task": bad,
+                                                                "runtime": bad, "topology": bad, "telemetry": bad},
+           "first_step": 0, "last_step": 2**53, "steps_done": 0, "status": bad, "elapsed_s": 1e300,
+           "incarnation": 2**53, "events": [[1, 1.0, event]],
+           "peers": [{"rank": 0, "status": bad, "pid": 1, "host": bad, "device": bad, "core": bad, "rejected": 2**53}]}
+    names = {bad[:protocol.MAX_NAME_CHARS]: 1.0, ("loss" + bad)[:protocol.MAX_NAME_CHARS]: -1e300}
+    huge = dict(record(4, 0, 1e300), R=1e300, lambda2=-1e300, lr=1e-300, step_time_s=-1e300, **names)
+    step = dict(GOOD_STEP, records=[huge, record(4, 1, -1e300)], rejected={bad[:40]: 2**53}, wall_s=1e300)
+    end = {"v": 2, "type": "end", "run_id": "abc123", "status": "done", "summary": [bad, "coteach: " + bad]}
+    return [frames(run), frames(step), event_frames(event, seq=4), event_frames(warning, seq=5),
+            event_frames(joined, seq=6), frames(end)]
+
+
+@pytest.mark.parametrize("when", [1e300, -1e300, -1.0, MAX_TIME * 2, "NaN", "Infinity"])
+def test_an_event_time_beyond_the_clock_is_dropped(when):
+    """1e300 passed once, and then ``time.localtime`` raised in the live view's thread: the view froze."""
+    good = event_frames(GOOD_EVENT)
+    assert parse_message(good) is not None and parse_message(event_frames(GOOD_EVENT, time=time.time())) is not None
+    text = json.dumps({"v": 2, "type": "event", "run_id": "abc123", "seq": 3, "time": 0.0, "event": GOOD_EVENT})
+    assert parse_message([TOPIC, text.replace('"time": 0.0', f'"time": {when}').encode()]) is None
+    run = {"v": 2, "type": "run", "run_id": "abc123", "header": {}, "events": [[1, 0.0, GOOD_EVENT]]}
+    assert parse_message(frames(run)) is not None
+    assert parse_message([TOPIC, json.dumps(run).replace("[1, 0.0,", f"[1, {when},").encode()]) is None
+
+
+def test_a_monitor_fed_hostile_messages_draws_them_literally():
+    msgs = [parse_message(f) for f in hostile_frames()]
+    assert None not in msgs
+    state = ConsoleState(read_cores=False)
+    for m in msgs:
+        apply(state, m)
+    state.event(RunEvent.of(EventKind.CHECKPOINT, step=1, path="x"), when=1e300)  # a local event, too
+    text = text_of(state)
+    assert unsafe(text) == set(), unsafe(text)
+    assert MARKUP in text and "\\u202e" in text and "\\x1b[2J" in text  # shown, escaped, not interpreted
+    assert "R 1e+300" in text and "lambda2 -1e+300" in text and "--:--:--" in text  # bounded, never raising
+    for line in msgs[-1]["summary"]:  # what `coteach monitor` prints at the end
+        assert unsafe(line) == set() and MARKUP in line
+    screen = io.StringIO()  # the live view, which froze when its refresh thread raised
+    with LiveConsole(state, Console(file=screen, force_terminal=True, width=170, color_system=None)) as live:
+        live._refresh()
+    assert MARKUP in screen.getvalue()
+
+
+def test_coteach_monitor_prints_hostile_text_literally(capsys):
+    from launcher.cli import main
+
+    ctx = zmq.Context()
+    pub = ctx.socket(zmq.PUB)
+    pub.setsockopt(zmq.LINGER, 0)
+    port = pub.bind_to_random_port("tcp://127.0.0.1")
+    result = {}
+    thread = threading.Thread(target=lambda: result.setdefault(
+        "rc", main(["monitor", "--connect", f"tcp://127.0.0.1:{port}", "--timeout", "20", "--no-live"])), daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 20
+        while thread.is_alive():
+            assert time.monotonic() < deadline, "monitor did not end"
+            pub.send_multipart(event_frames(GOOD_EVENT, time=1e300))  # dropped, counted
+            for f in hostile_frames():
+                pub.send_multipart(f)
+            thread.join(0.2)
+    finally:
+        pub.close()
+        ctx.term()
+    out = capsys.readouterr().out
+    assert result["rc"] == 0 and "dropped 1 invalid telemetry message" in out
+    assert unsafe(out) == set(), unsafe(out)
+    assert f"[event] rejected a peer from {MARKUP}" in out and out.rstrip().splitlines()[-1].startswith("coteach: [/x]")
+
+
+def test_telemetry_takes_every_step_a_valid_run_sends():
+    """The limits agree: every peer a run may have, each with a record of the runtime's keys and a DONE's
+    largest losses (protocol.MAX_SCALARS, names of protocol.MAX_NAME_CHARS), and an infinite step time
+    (two finite timings whose sum overflows), make a valid step message within MAX_BYTES."""
+    losses = {f"{i:02d}".ljust(protocol.MAX_NAME_CHARS, "x"): -1.2345678901234567e-300
+              for i in range(protocol.MAX_SCALARS)}
+    protocol.SCHEMAS[protocol.DONE]["losses"].check("losses", losses)  # what the protocol lets a peer report
+    assert MAX_PEERS == next(f for f in dataclasses.fields(RuntimeConfig) if f.name == "peers").metadata["bounds"][1]
+    plan = StepPlan(2**40, 2**31 - 1, 0.5, 0.1, 1e-3)
+    records = [step_record(plan, rank, losses, 1e308 + 1e308) for rank in range(MAX_PEERS)]
+    body = {"v": 2, "run_id": "r" * protocol.MAX_NAME_CHARS, "step": plan.step, "wall_s": 0.5, "relay_s": 0.1,
+            "incarnation": 2**31 - 1, "rejected": {code: 2**40 for code in protocol.ERROR_CODES}, "records": records}
+    data = json.dumps(body).encode()  # as the Coordinator sends it
+    assert len(data) <= MAX_BYTES
+    msg = parse_message([TOPIC, data])
+    assert msg is not None and len(msg["records"]) == MAX_PEERS
+    assert all(r["step_time_s"] is None for r in msg["records"]) and set(losses) <= set(msg["records"][0])
+
+
+def test_the_publisher_sends_strict_json_a_timing_that_is_not_finite_as_null(monkeypatch):
+    pub = TelemetryPublisher("tcp://127.0.0.1:*", a_state())
+    sent: list[list[bytes]] = []
+    monkeypatch.setattr(pub.sock, "send_multipart", lambda parts, flags=0: sent.append(parts))
+    try:
+        pub.on_step(StepPlan(5, 0, 0.84, 0.05, 3.2e-4), [dict(record(5, 0, 1.0), step_time_s=float("inf"),
+                                                                loss=float("nan"))])
+    finally:
+        monkeypatch.undo()
+        pub.close()
+    steps = [parse_message(f) for f in sent if b'"type": "step"' in f[1]]
+    assert len(steps) == 1 and steps[0] is not None
+    assert steps[0]["records"][0]["step_time_s"] is None and steps[0]["records"][0]["loss"] is None

@@ -4,6 +4,7 @@ also across a torchrun restart after a fault drill; nothing is left behind."""
 from __future__ import annotations
 
 import json
+from datetime import timedelta
 import os
 import re
 import shutil
@@ -22,11 +23,11 @@ from coteach.runtime import protocol
 from coteach.runtime.config import ConfigError
 from coteach.runtime.peer_process import PeerOptions, run_peer
 from coteach.runtime.run_dir import RunDirError
-from launcher.elastic import (MARKER, PORT_KEY, GangEnv, check_gang, coordinator_port, open_or_create,
-                              write_error_file)
+from launcher.elastic import (GANGS_KEY, MARKER, PORT_KEY, GangEnv, check_gang, coordinator_port, open_or_create,
+                              read_gang_file, write_error_file, write_gang_file)
 from launcher.errors import UsageError
 from launcher.worker import build_from_config_text
-from tests.launcher.procs import COTEACH, FAST, ROOT, TOY, Procs, assert_none_left, trace
+from tests.launcher.procs import COTEACH, FAST, ROOT, TOY, Procs, assert_none_left, processes_mentioning, trace
 
 STEPS = 20
 TORCHRUN = [str(Path(sys.executable).with_name("torchrun"))]
@@ -85,10 +86,12 @@ def test_run_folder_made_once_continued_by_a_restart_of_the_same_torchrun_run(tm
 
 
 class _Store:
-    """torchrun's store as the peers use it: get (waits, here: fails at once if the key is missing)."""
+    """torchrun's store as the peers use it: get (waits, here: fails at once if the key is missing) and
+    add(key, 0) (reads a counter)."""
 
-    def __init__(self, values: list[str]):
+    def __init__(self, values: list[str], gangs: int = 1):
         self.values = values  # what successive reads return (the last one stays)
+        self.gangs = gangs
 
     def get(self, key: str) -> bytes:
         assert key == PORT_KEY
@@ -96,8 +99,12 @@ class _Store:
             raise RuntimeError("wait timeout after 1000ms, keys: /coteach/coordinator_port")
         return (self.values.pop(0) if len(self.values) > 1 else self.values[0]).encode()
 
+    def add(self, key: str, amount: int) -> int:
+        assert key == GANGS_KEY and amount == 0
+        return self.gangs
 
-def test_peers_take_the_published_port_only_once_it_accepts_connections():
+
+def test_peers_take_the_port_rank_0_wrote_into_the_run_folder_once_it_accepts_connections(tmp_path):
     import socket
 
     with socket.socket() as live, socket.socket() as gone:
@@ -105,9 +112,46 @@ def test_peers_take_the_published_port_only_once_it_accepts_connections():
         live.listen()
         gone.bind(("127.0.0.1", 0))  # bound, never listening: an earlier gang's coordinator, gone
         stale, port = gone.getsockname()[1], live.getsockname()[1]
-        assert coordinator_port(_Store([str(stale), str(stale), str(port)]), "127.0.0.1", 30) == port
-        assert "did not accept connections within 1 s" in coordinator_port(_Store([str(stale)]), "127.0.0.1", 1)
-    assert "did not publish its port within 5 s (wait timeout" in coordinator_port(_Store([]), "127.0.0.1", 5)
+        write_gang_file(tmp_path, 0, stale, None)  # gang 0's record; the store already counts gang 1
+        store = _Store([f"0:{stale}"], gangs=2)
+        found = {}
+
+        def rank_0_of_gang_1():  # writes its record a moment later, then the store's value
+            time.sleep(0.5)
+            write_gang_file(tmp_path, 1, port, tmp_path / "gang" / "keys")
+            store.values = [f"1:{port}"]
+
+        writer = threading.Thread(target=rank_0_of_gang_1)
+        writer.start()
+        found["port"] = coordinator_port(store, tmp_path, "127.0.0.1", 30)
+        writer.join()
+        assert found["port"] == (port, tmp_path / "gang" / "keys", "")
+        assert oct((tmp_path / "gang").stat().st_mode & 0o777) == "0o700"
+        write_gang_file(tmp_path, 1, stale, None)
+        assert "its port 127.0.0.1:%d did not accept connections" % stale in \
+            coordinator_port(_Store([f"1:{stale}"], gangs=2), tmp_path, "127.0.0.1", 1)
+    assert "RANK 0 wrote no record of gang 4" in coordinator_port(_Store(["4:1"], gangs=5), tmp_path, "127.0.0.1", 1)
+    assert "did not publish its port within 5 s (wait timeout" in coordinator_port(_Store([]), tmp_path, "127.0.0.1", 5)
+
+
+def test_a_store_value_naming_another_port_is_reported_with_its_holder_and_not_followed(tmp_path):
+    """The redirect of issue 29: a local process writes its own port under the store's key. The peer
+    joins the port of the run folder's record and names the other port and the process that holds it."""
+    import socket
+
+    with socket.socket() as real, socket.socket() as fake:
+        for sock in (real, fake):
+            sock.bind(("127.0.0.1", 0))
+            sock.listen()
+        ports = real.getsockname()[1], fake.getsockname()[1]
+        write_gang_file(tmp_path, 0, ports[0], None)
+        port, keys, report = coordinator_port(_Store([f"0:{ports[1]}"]), tmp_path, "127.0.0.1", 10)
+    assert port == ports[0] and keys is None
+    assert f"store names port {ports[1]} for this gang's coordinator, held by pid {os.getpid()}" in report
+    assert "a redirect attempt" in report and f"joining the coordinator at port {port}" in report
+    for bad in ('{"gang": 0, "port": 99999, "keys": null}', '{"gang": 0, "port": 5, "keys": "../x"}', "nonsense"):
+        (tmp_path / "gang" / "coordinator.json").write_text(bad)
+        assert read_gang_file(tmp_path) is None
 
 
 def _cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
@@ -165,6 +209,65 @@ def test_torchrun_gang_equals_coteach_launch(tmp_path, reference):
         assert (tmp_path / "run" / "checkpoints" / f"step_{STEPS:08d}" / "manifest.json").is_file()
     finally:
         procs.kill_all()
+    assert_none_left(str(tmp_path))
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_a_store_redirect_is_reported_and_the_gang_trains_on_with_its_own_coordinator(tmp_path, reference):
+    """Issue 29's redirect: a local process writes its own port under the store key the peers read (over
+    and over, from the gang's start). No HELLO reaches it; the peers name it and join their coordinator;
+    the run equals the fault-free one."""
+    import torch.distributed as dist
+
+    from coteach.runtime.sockets import free_tcp_port
+
+    procs = Procs(tmp_path / "logs")
+    ctx = zmq.Context()
+    fake = ctx.socket(zmq.ROUTER)
+    fake.setsockopt(zmq.LINGER, 0)
+    fake_port = fake.bind_to_random_port("tcp://127.0.0.1")
+    stop = threading.Event()
+    master = free_tcp_port()
+    try:  # a static rendezvous: the store's port is known (anyone on the host can find it: the gang's environ)
+        procs.start("gang", [*TORCHRUN, "--nnodes", "1", "--node-rank", "0", "--rdzv-backend", "static",
+                             "--master-addr", "127.0.0.1", "--master-port", str(master), "--nproc-per-node", "3",
+                             "--max-restarts", "0", "--monitor-interval", "0.1", "-m", "coteach", "elastic",
+                             "--config", TOY, "--peers", "2", "--run-dir", str(tmp_path / "run"), "--steps",
+                             str(STEPS), "--no-live", *FAST])
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                store = dist.TCPStore("127.0.0.1", master, is_master=False, wait_for_workers=False,
+                                      timeout=timedelta(seconds=5))
+                break
+            except (RuntimeError, ValueError):
+                assert time.monotonic() < deadline, procs.log("gang")
+                time.sleep(0.01)
+
+        def redirect():
+            while not stop.is_set():
+                try:
+                    store.set(PORT_KEY, f"0:{fake_port}")  # the workers share the agent's store, unprefixed
+                except RuntimeError:  # the store is gone with the gang
+                    return
+                time.sleep(0.01)
+
+        attacker = threading.Thread(target=redirect, daemon=True)
+        attacker.start()
+        assert procs.wait("gang", timeout=200) == 0, procs.log("gang")[-4000:]
+        stop.set()
+        attacker.join(timeout=5)
+        log = procs.log("gang")
+        assert f"store names port {fake_port} for this gang's coordinator, held by pid {os.getpid()}" in log, log[-4000:]
+        assert "a redirect attempt" in log
+        assert not fake.poll(0)  # nothing ever reached the fake coordinator: no HELLO, no host or pid
+        assert trace(tmp_path / "run") == reference
+    finally:
+        stop.set()
+        procs.kill_all()
+        fake.close()
+        ctx.term()
     assert_none_left(str(tmp_path))
 
 
@@ -240,7 +343,10 @@ def test_a_peer_stopped_unfinished_leaves_the_end_to_torchrun_on_the_coordinator
     ctx = zmq.Context()
     router = ctx.socket(zmq.ROUTER)
     router.setsockopt(zmq.LINGER, 0)
-    store.set(PORT_KEY, str(router.bind_to_random_port("tcp://127.0.0.1")))
+    port = router.bind_to_random_port("tcp://127.0.0.1")
+    write_gang_file(tmp_path / "run", 0, port, None)  # as RANK 0 of gang 0 does: its record, then the store
+    store.add(GANGS_KEY, 1)
+    store.set(PORT_KEY, f"0:{port}")
     env = {"RANK": "1", "LOCAL_RANK": "1" if group_rank == 0 else "0", "WORLD_SIZE": "3",
            "LOCAL_WORLD_SIZE": "3" if group_rank == 0 else "2", "GROUP_RANK": str(group_rank),
            "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(store.port)}
@@ -257,7 +363,7 @@ def test_a_peer_stopped_unfinished_leaves_the_end_to_torchrun_on_the_coordinator
             with pytest.raises(subprocess.TimeoutExpired):
                 proc.wait(timeout=5)  # still there, 5 s after the STOP
             proc.send_signal(signal.SIGTERM)  # torchrun, once it has seen the coordinator exit
-            assert proc.wait(timeout=30) == -signal.SIGTERM
+            assert proc.wait(timeout=30) == 143  # SIGTERM unwinds like Ctrl-C: 128 + 15
         else:
             assert procs.wait("peer", timeout=60) == 5, procs.log("peer")
     finally:
@@ -298,15 +404,21 @@ def test_a_gang_peer_stopped_before_the_run_finished_fails(tmp_path, reason, sta
 
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-def test_ctrl_c_checkpoints_and_resume_continues_to_the_fault_free_trace(tmp_path, reference):
-    """Ctrl-C on torchrun's terminal (SIGINT to its process group): the coordinator finishes the step,
-    checkpoints and stops the peers; the same command with --resume gives the uninterrupted trace."""
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_stop_signal_checkpoints_and_resume_continues_to_the_fault_free_trace(tmp_path, reference, sig):
+    """Ctrl-C on torchrun's terminal (SIGINT to its process group), or SIGTERM to torchrun (Slurm's time
+    limit or preemption, a deleted pod: torchrun sends SIGTERM to every process of the gang): the
+    coordinator finishes the step, checkpoints and stops the peers; the same command with --resume gives
+    the uninterrupted trace."""
     procs = Procs(tmp_path / "logs")
     slow = ["--set", "toy.step_sleep_s=0.2"]  # changes no number; the interrupt lands mid-run
     try:
         _torchrun(procs, "gang", tmp_path / "run", *slow)
         procs.wait_for("gang", rf"step 3/{STEPS} ", 120)  # 17 steps of 0.2 s left for the interrupt to land
-        os.killpg(procs.procs["gang"].pid, signal.SIGINT)  # its own session: the terminal's group
+        if sig == signal.SIGINT:
+            os.killpg(procs.procs["gang"].pid, signal.SIGINT)  # its own session: the terminal's group
+        else:
+            procs.procs["gang"].send_signal(signal.SIGTERM)  # torchrun alone; it signals its workers
         assert procs.wait("gang", timeout=120) != 0  # torchrun itself reports the signal
         log = procs.log("gang")
         match = re.search(r"interrupted: checkpointing step (\d+)", log)

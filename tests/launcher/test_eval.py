@@ -143,3 +143,16 @@ def test_middlebury_eval_config_is_a_valid_recipe():
 
     cfg = from_mapping(EvalConfig, read_yaml(str(ROOT / "configs" / "middlebury_eval.yaml")))
     assert "middlebury" in cfg.datasets and set(cfg.methods) == {"farneback", "dis-fast", "dis"}
+
+
+def test_the_table_shows_file_names_literally(capsys):
+    """Sample names are file names: ``[/x]`` used to raise (rich markup), an ESC reached the terminal."""
+    from coteach.tasks.tools import Scores
+    from launcher.evaluate import print_table
+
+    name = "[/x][bold]pair\x1b[2J\u202e"
+    print_table(Scores(result={"dataset": "middlebury:[/x]", "method": "dis\x1b]0;t\x07", "samples": [
+        {"name": name, "epe": 1.0}]}, columns=("epe",), mean={"epe": 1.0}))
+    out = capsys.readouterr().out
+    assert "[/x][bold]pair\\x1b[2J\\u202e" in out and "middlebury:[/x]: dis\\x1b]0;t\\x07" in out
+    assert not any(c in out for c in "\x1b\x07\u202e")

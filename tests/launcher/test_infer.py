@@ -264,3 +264,19 @@ def test_plot_reads_a_run_whose_last_metrics_line_is_torn(tmp_path):
     rec = {"step": 0, "epoch": 0, "peer": 0, "loss": 1.0, "loss_ph": 1.0}
     (run / "metrics.jsonl").write_text(json.dumps(rec) + "\n" + '{"step": 1, "pe')
     assert [r["step"] for r in plot.read_records(run)] == [0]
+
+
+def test_the_progress_bar_shows_a_pair_s_name_literally():
+    """A pair is named after its files: ``[/x]`` used to raise (rich markup), an ESC reached the terminal."""
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from launcher.infer import progress_columns, shown
+
+    console = Console(record=True, width=200, color_system=None)
+    progress = Progress(*progress_columns(), console=console, auto_refresh=False)
+    progress.add_task(shown("frames/[/x][blink]a\x1b[2J\u202e\u2028.png"), total=2)
+    console.print(progress.make_tasks_table(progress.tasks))
+    text = console.export_text()
+    assert "frames/[/x][blink]a\\x1b[2J\\u202e\\u2028.png" in text
+    assert not any(c in text for c in "\x1b\u202e\u2028")

@@ -183,6 +183,40 @@ def test_ctrl_c_while_joining_coteach_coordinator_exits_130(tmp_path):
     assert_none_left(str(tmp_path))
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("target", ["coordinator", "worker1"])
+def test_sigterm_mid_run_checkpoints_and_resume_gives_the_clean_trace(tmp_path, reference, target):
+    """SIGTERM (a Kubernetes eviction, Slurm) to `coteach coordinator`, or to one of its workers (which
+    sends LEAVE): the step finishes, is checkpointed, every worker is STOPped, the coordinator exits 143
+    with the resume command; resumed with fresh workers, the run equals the one nobody stopped."""
+    from coteach.runtime.checkpoint import read_latest
+
+    procs = Procs(tmp_path / "logs")
+    try:
+        endpoint = coordinator(procs, tmp_path / "run")
+        for r in range(2):
+            worker(procs, f"worker{r}", endpoint, r, tmp_path / f"host{r}")
+        procs.wait_for("coordinator", r"\nstep 4/", 120)
+        procs.procs[target].send_signal(signal.SIGTERM)
+        assert wait_exit(procs, "coordinator") == 143, procs.log("coordinator")[-3000:]
+        log = procs.log("coordinator")
+        step = read_latest(tmp_path / "run").step
+        assert 4 <= step < STEPS and f"checkpoint at step {step}" in log, log[-3000:]
+        assert f"resume with: coteach coordinator --resume {tmp_path / 'run'}" in log and "Traceback" not in log
+        for r in range(2):
+            assert wait_exit(procs, f"worker{r}", 60) == (143 if f"worker{r}" == target else 0)
+        procs.start("resumed", [*COTEACH, "coordinator", "--resume", str(tmp_path / "run"), "--bind",
+                                "tcp://127.0.0.1:*", "--steps", str(STEPS - step)])
+        endpoint = procs.wait_for("resumed", r"listening at (tcp://127\.0\.0\.1:\d+)", 120).group(1)
+        for r in range(2):
+            worker(procs, f"again{r}", endpoint, r, tmp_path / f"host{r}")
+        assert wait_exit(procs, "resumed", 180) == 0, procs.log("resumed")[-3000:]
+        assert trace(tmp_path / "run") == reference
+    finally:
+        procs.kill_all()
+    assert_none_left(str(tmp_path))
+
+
 def _peer_processes(run_dir: Path) -> list[int]:
     return [pid for pid, cmd in processes_mentioning(str(run_dir)) if "launcher.worker" in cmd]
 
@@ -351,13 +385,15 @@ def test_a_worker_refuses_checkpoint_paths_outside_its_run_folder(tmp_path, kind
         fake.close()
 
 
-@pytest.mark.parametrize("when", ["joining", "member-stop", "member-twice"])
-def test_ctrl_c_ends_a_worker_with_status_130(tmp_path, when):
-    """`coteach worker` started by hand. Ctrl-C while it waits for its WELCOME (the coordinator has its
-    HELLO and has not answered): it leaves at once. Once a member, it may share its coordinator's
-    terminal (which then finishes the step, checkpoints and STOPs it): it keeps serving until the STOP;
-    a second Ctrl-C makes it leave at once, telling the coordinator first (which faults it then instead
-    of after its heartbeats). One line each, status 130, nothing left behind."""
+@pytest.mark.parametrize("when,sig", [("joining", signal.SIGINT), ("joining", signal.SIGTERM),
+                                      ("member-stop", signal.SIGTERM), ("member-twice", signal.SIGINT)])
+def test_a_stop_signal_ends_a_worker_with_status_128_plus_the_signal(tmp_path, when, sig):
+    """`coteach worker` started by hand; SIGTERM is Ctrl-C (SIGINT). Signalled while it waits for its WELCOME
+    (the coordinator has its HELLO and has not answered): it leaves at once. Once a member, it tells the
+    coordinator (LEAVE: the run then stops after the step, with a checkpoint) and keeps serving until the
+    STOP; a second signal makes it leave at once, telling the coordinator first (which faults it then
+    instead of after its heartbeats). One line each, status 130 or 143, nothing left behind."""
+    name = signal.Signals(sig).name
     fake = FakeCoordinator(tmp_path)
     procs = Procs(tmp_path / "logs")
     try:
@@ -365,24 +401,26 @@ def test_ctrl_c_ends_a_worker_with_status_130(tmp_path, when):
         pid = procs.procs["worker"].pid
         if when == "joining":
             fake.recv(protocol.HELLO)
-            os.kill(pid, signal.SIGINT)
+            os.kill(pid, sig)
         else:
             fake.admit()
             procs.wait_for("worker", r"coteach peer 0: pid \d+", 60)  # joined and built its task
-            os.kill(pid, signal.SIGINT)
-            procs.wait_for("worker", r"coteach peer 0: interrupted: leaving when the coordinator stops the run "
-                                     r"\(Ctrl-C again to leave now\)", 60)
+            os.kill(pid, sig)
+            _, leave = fake.recv(protocol.LEAVE)
+            assert leave.fields["signal"] == sig, leave.fields
+            procs.wait_for("worker", rf"coteach peer 0: {name}: the run stops after this step, with a checkpoint "
+                                     rf"\({name} again to leave now\)", 60)
             assert procs.procs["worker"].poll() is None  # still a member
             if when == "member-stop":
                 fake.send(protocol.stop("run finished"))
             else:
-                os.kill(pid, signal.SIGINT)
+                os.kill(pid, sig)
                 _, error = fake.recv(protocol.ERROR)
-                assert error.fields["message"] == "interrupted (SIGINT)", error.fields
-        assert wait_exit(procs, "worker", 60) == 130, procs.log("worker")
+                assert error.fields["message"] == f"interrupted ({name})", error.fields
+        assert wait_exit(procs, "worker", 60) == 128 + sig, procs.log("worker")
         log = procs.log("worker")
         last = "stopped by the coordinator (run finished)" if when == "member-stop" else \
-            "coteach peer: interrupted (SIGINT)"
+            f"coteach peer: interrupted ({name})"
         assert log.rstrip().splitlines()[-1].endswith(last) and "Traceback" not in log, log
     finally:
         procs.kill_all()

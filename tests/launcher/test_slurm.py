@@ -3,6 +3,7 @@ real ``sbatch`` of cluster/slurm/coteach.sbatch with a kill drill where a Slurm 
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -87,6 +88,14 @@ def _slurm_here() -> str | None:
     if info.returncode != 0 or not any(s.strip() in ("idle", "mix") for s in info.stdout.split()):
         return f"no idle Slurm node here (sinfo: {(info.stdout + info.stderr).strip()[:200] or info.returncode})"
     return None
+
+
+
+def test_the_job_asks_for_sigterm_ahead_of_its_time_limit():
+    """Slurm then SIGTERMs the gang (torchrun passes it on) while there is time to finish the step and
+    checkpoint it; at the limit itself it would SIGKILL after KillWait (30 s by default)."""
+    found = re.findall(r"^#SBATCH --signal=TERM@(\d+)$", SBATCH.read_text(encoding="utf-8"), re.M)
+    assert found and int(found[0]) >= 60, found
 
 
 def test_sbatch_with_a_kill_drill_equals_the_fault_free_launch(tmp_path):

@@ -13,7 +13,9 @@ Frames = Sequence[bytes]
 
 
 def bad_version_hello() -> bytes:
-    return msgpack.packb({"type": "HELLO", "protocol": 2})
+    from coteach.runtime.protocol import PROTOCOL_VERSION
+
+    return msgpack.packb({"type": "HELLO", "protocol": PROTOCOL_VERSION + 1})
 
 
 def huge_dim_maps() -> list[bytes]:
@@ -69,3 +71,60 @@ class Stranger:
     def join(self, timeout: float = 60.0) -> None:
         self.thread.join(timeout)
         assert not self.thread.is_alive(), "the stranger did not finish"
+
+
+def zmtp_client(endpoint: str, socket_type: bytes, timeout_s: float = 10.0):
+    """A plain TCP socket that has done a ZMTP 3.0 NULL handshake as ``socket_type`` with ``endpoint``
+    (tcp://HOST:PORT): what a stranger who writes its own frames holds (no libzmq to slow it down)."""
+    import socket
+
+    from tests.runtime.zmtp_wire import GREETING, _property, zmtp_frame
+
+    host, port = endpoint[len("tcp://"):].rsplit(":", 1)
+    sock = socket.create_connection((host, int(port)), timeout=timeout_s)
+    sock.sendall(GREETING)
+    sock.sendall(zmtp_frame(b"\x05READY" + _property(b"Socket-Type", socket_type), command=True))
+    return sock
+
+
+def subscription_flood(endpoint: str, count: int, size: int, seed: int = 0) -> int:
+    """Issue 29's first attack: ``count`` distinct random subscriptions of ``size`` bytes to a telemetry
+    publisher (ZMTP 3.0 subscription messages: 0x01 + topic); returns the bytes sent."""
+    import random
+
+    from tests.runtime.zmtp_wire import zmtp_frame
+
+    rng = random.Random(seed)
+    sock = zmtp_client(endpoint, b"SUB")
+    sent = 0
+    try:
+        batch = bytearray()
+        for i in range(count):
+            batch += zmtp_frame(b"\x01" + rng.randbytes(size))
+            if len(batch) > 1 << 20 or i == count - 1:
+                sock.sendall(batch)
+                sent += len(batch)
+                batch.clear()
+    finally:
+        sock.close()
+    return sent
+
+
+def unfinished_message(endpoint: str, socket_type: bytes, total: int, frame: int) -> int:
+    """Issue 29's second attack: frames of ``frame`` bytes with the MORE flag, never a last one, ``total``
+    bytes in all (each frame under the socket's MAXMSGSIZE); returns the bytes sent. The connection is
+    left open until the caller closes the socket it returns with the count."""
+    import struct
+
+    sock = zmtp_client(endpoint, socket_type)
+    body = bytes(frame)
+    head = bytes([0x01 | 0x02]) + struct.pack(">Q", frame) if frame > 255 else bytes([0x01, frame])
+    one = head + body
+    sent = 0
+    try:
+        while sent < total:
+            sock.sendall(one * max(1, min(64, (total - sent) // len(one))))
+            sent += len(one) * max(1, min(64, (total - sent) // len(one)))
+    except OSError:  # the other side cut the connection: what a bound does
+        pass
+    return sock, sent

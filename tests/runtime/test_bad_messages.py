@@ -44,7 +44,7 @@ class Rogue(Recorder):
         monitor.close(0)
         rng = np.random.default_rng(0)
         good = protocol.maps(0, 0, {"suspicion": np.zeros(8, np.float16)})
-        hello_v2 = msgpack.packb({"type": "HELLO", "protocol": 2})
+        hello_v2 = msgpack.packb({"type": "HELLO", "protocol": protocol.PROTOCOL_VERSION + 1})
         for parts in ([hello_v2], [bytes(5000)], [b"\xc1\xc1"], [msgpack.packb({"type": "NOPE"})],
                       good[:1], [*good, b"x"], [rng.bytes(100)], [rng.bytes(10), rng.bytes(10)], good):
             sock.send_multipart(parts)

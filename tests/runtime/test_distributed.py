@@ -238,8 +238,14 @@ def test_launcher_killed_takes_its_peers_with_it(tmp_path):
 
 
 @pytest.mark.slow
-def test_ctrl_c_checkpoints_stops_every_peer_and_resumes_as_an_uninterrupted_run(tmp_path):
-    run_dir = tmp_path / "sigint"
+@pytest.mark.parametrize("target,sig,status", [("launcher", signal.SIGINT, 130), ("launcher", signal.SIGTERM, 143),
+                                               ("worker", signal.SIGTERM, 143)])
+def test_a_stop_signal_checkpoints_stops_every_peer_and_resumes_as_an_uninterrupted_run(tmp_path, target, sig,
+                                                                                          status):
+    """SIGTERM is Ctrl-C: to the launcher (Slurm, torchrun, a pod's eviction, `kill`) or to one worker (its
+    LEAVE), the step in progress finishes, is checkpointed, every peer stops, exit 128 + signal; --resume
+    then gives the run nobody interrupted."""
+    run_dir = tmp_path / "stopped"
     cmd = [sys.executable, "-m", "launcher.cli", "launch", "--config", str(ROOT / "configs" / "toy.yaml"),
            "--run-dir", str(run_dir), "--no-live", "--set", "toy.step_sleep_s=0.1", *FAST]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
@@ -254,13 +260,18 @@ def test_ctrl_c_checkpoints_stops_every_peer_and_resumes_as_an_uninterrupted_run
         pids = [int(p) for p in subprocess.run(["pgrep", "-f", f"launcher.worker.*{run_dir}"],
                                                capture_output=True, text=True).stdout.split()]
         assert len(pids) == 2
-        proc.send_signal(signal.SIGINT)
+        if target == "launcher":
+            proc.send_signal(sig)
+        else:
+            os.kill(max(pids), sig)
         rest, _ = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
     text = "".join(out) + rest
-    assert proc.returncode == 130, text
+    assert proc.returncode == status, text
+    if target == "worker":
+        assert "was sent SIGTERM at step" in text and "the run stops after this step, with a checkpoint" in text
     assert f"resume with: coteach launch --resume {run_dir}" in text
     from coteach.runtime.checkpoint import read_latest
 

@@ -41,6 +41,8 @@ SENTENCES = [
     (RunEvent.of(K.INTERRUPTED_JOINING, joined=1, peers=2),
      "interrupted while waiting for peers to join (1 of 2 had joined)"),
     (RunEvent.of(K.INTERRUPTED, step=7), "interrupted: checkpointing step 7"),
+    (RunEvent.of(K.PEER_LEAVING, peer=1, step=7, signal="SIGTERM"),
+     "peer 1 was sent SIGTERM at step 7: the run stops after this step, with a checkpoint"),
     (RunEvent.of(K.NONFINITE_LOSSES, peer=0, step=3, names=["loss", "loss_ph"]),
      "peer 0 reports non-finite loss, loss_ph at step 3 (diverged?); no checkpoint is committed while it does"),
     (RunEvent.of(K.NO_CHECKPOINT, step=4, peers=[0], losses=[["loss"]]),

@@ -41,6 +41,7 @@ TEMPLATES = {  # one valid header per kind (the HELLO's task is not the run's: n
     protocol.PONG: dict(seq=1),
     protocol.STOP: dict(reason="bye"),
     protocol.ERROR: dict(incarnation=0, step=-1, message="boom"),
+    protocol.LEAVE: dict(incarnation=0, step=-1, signal=15),
 }
 
 # values msgpack can carry, biased to the edges

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import itertools
 import json
+import os
 import subprocess
 import threading
 import time
@@ -19,8 +20,9 @@ from coteach.runtime.coordinator import Coordinator, PeerFault, RunFailed, max_f
 from coteach.runtime.local import LocalRuntime
 from coteach.runtime.metrics import MetricsError, read_metrics
 from coteach.runtime.run_dir import create_run_dir
-from coteach.runtime.sockets import is_loopback
-from launcher.distributed import launch_distributed
+from coteach.runtime.config import ConfigError
+from coteach.runtime.sockets import is_loopback, private_ipc_dir
+from launcher.distributed import check_bind, launch_distributed
 from launcher.launch import PlainLog
 from tests.launcher.procs import COTEACH, FAST, ROOT, TOY, Procs, assert_none_left, trace
 from tests.runtime.strangers import Stranger, bad_version_hello, huge_dim_maps
@@ -144,6 +146,15 @@ def test_error_text_is_cleaned_before_printing():
     assert clean.startswith("boom\\x1b[2J")
 
 
+def test_a_peer_prints_the_coordinator_s_reasons_cleaned():
+    """REJECT and STOP reasons come from whoever answers at the coordinator's address."""
+    from coteach.runtime.peer_process import _reason
+
+    for frames in (protocol.reject("full\x1b[2J\u202e[/x]", True), protocol.stop("done\r\u2028\u2066x")):
+        shown = _reason(protocol.decode(frames))
+        assert shown == protocol.printable(shown) and not any(c in shown for c in "\x1b\r\u202e\u2028\u2066")
+
+
 def test_sockets_carry_the_limits(tmp_path):
     cfg = toy_config()
     task = cfg.entry.build(cfg.task_config, cfg.run)
@@ -170,11 +181,30 @@ def test_sockets_carry_the_limits(tmp_path):
 
 
 @pytest.mark.parametrize("endpoint, local", [("tcp://127.0.0.1:5555", True), ("tcp://localhost:1", True),
-                                             ("tcp://[::1]:5", True), ("ipc:///tmp/x", True),
+                                             ("tcp://[::1]:5", True), ("ipc:///tmp/x", False),
                                              ("tcp://0.0.0.0:5555", False), ("tcp://*:5555", False),
                                              ("tcp://10.0.0.1:5555", False), ("tcp://eth0:5555", False)])
 def test_is_loopback(endpoint, local):
     assert is_loopback(endpoint) is local
+
+
+def test_an_ipc_socket_is_private_only_inside_a_private_folder():
+    """Anyone on this host can connect to a socket in /tmp: only a folder of this user's with no group or
+    other access (private_ipc_dir) keeps them out."""
+    folder = private_ipc_dir()
+    try:
+        assert is_loopback(f"ipc://{folder}/coordinator") and is_loopback(f"ipc://{folder}/deeper/coordinator")
+        check_bind(f"ipc://{folder}/coordinator", curve=False, insecure=False)
+        os.chmod(folder, 0o750)
+        assert not is_loopback(f"ipc://{folder}/coordinator")
+    finally:
+        os.rmdir(folder)
+    assert not is_loopback("ipc:///tmp/x.sock") and not is_loopback("ipc://@abstract")
+    with pytest.raises(ConfigError, match=r"ipc:///tmp/x.sock is not in a private folder .*mkdir -m 700 DIR.*"
+                                          r"coteach keys generate keys --peers 2.*--insecure"):
+        check_bind("ipc:///tmp/x.sock", curve=False, insecure=False)
+    check_bind("ipc:///tmp/x.sock", curve=False, insecure=True)
+    check_bind("ipc:///tmp/x.sock", curve=True, insecure=False)
 
 
 def test_a_non_loopback_bind_without_curve_is_refused_unless_insecure(tmp_path):

@@ -60,7 +60,7 @@ def valid_step():
 
 CASES = {
     P.HELLO: (lambda: P.hello("flow", SHA, pid=123, host="node-1", device="cuda:0", rank=1),
-              dict(protocol=1, package=P.PACKAGE_VERSION, task="flow", config_hash=SHA, rank=1,
+              dict(protocol=P.PROTOCOL_VERSION, package=P.PACKAGE_VERSION, task="flow", config_hash=SHA, rank=1,
                    pid=123, host="node-1", device="cuda:0")),
     P.WELCOME: (lambda: P.welcome(1, "run-1", 2, CONFIG),
                 dict(rank=1, run_id="run-1", incarnation=2, config_hash=P.config_hash(CONFIG),
@@ -82,6 +82,7 @@ CASES = {
     P.STOP: (lambda: P.stop("done"), dict(reason="done")),
     P.ERROR: (lambda: P.error(2, -1, "RuntimeError: boom"),
               dict(incarnation=2, step=-1, message="RuntimeError: boom")),
+    P.LEAVE: (lambda: P.leave(2, -1, 15), dict(incarnation=2, step=-1, signal=15)),
 }
 
 
@@ -432,9 +433,10 @@ def test_expected_arrays():
 
 
 def test_hello_version_and_check_hello():
-    frames = P.hello("flow", SHA, pid=1, host="h", protocol=2)
+    other = P.PROTOCOL_VERSION + 1
+    frames = P.hello("flow", SHA, pid=1, host="h", protocol=other)
     err = rejects("version", frames)
-    assert "2" in err.reason
+    assert str(other) in err.reason
     hello = msgpack.unpackb(frames[0])
     # another version is named even if its HELLO has other keys
     rejects("version", pack({"type": "HELLO", "protocol": 7, "whatever": 1}))
@@ -536,7 +538,7 @@ def test_no_pickle_based_apis():
 
 
 def test_imports_stay_task_agnostic_and_small():
-    allowed = {"__future__", "hashlib", "math", "re", "dataclasses", "importlib", "typing",
+    allowed = {"__future__", "hashlib", "math", "re", "unicodedata", "dataclasses", "importlib", "typing",
                "msgpack", "numpy", "coteach.runtime.schedule", "coteach.runtime.task"}
     imported = set()
     for node in ast.walk(ast.parse(SOURCE)):
@@ -545,3 +547,20 @@ def test_imports_stay_task_agnostic_and_small():
         elif isinstance(node, ast.ImportFrom):
             imported.add(node.module)
     assert imported <= allowed, imported - allowed
+
+
+@pytest.mark.parametrize("raw, shown", [
+    ("a\x1b[2Jb", "a\\x1b[2Jb"),                                       # terminal escapes (C0)
+    ("\r\x07\x9b\x85", "\\x0d\\x07\\x9b\\x85"),                            # carriage return, bell, C1
+    ("x\u202ey\u2066z\u2069", "x\\u202ey\\u2066z\\u2069"),               # bidi override, isolates
+    ("one\u2028two\u2029", "one\\u2028two\\u2029"),                     # line / paragraph separators
+    ("zero\u200bwidth\u200f\ufeff\u061c", "zero\\u200bwidth\\u200f\\ufeff\\u061c"),  # other format characters
+    ("tag\U000e0041", "tag\\U000e0041"),                                # beyond the BMP
+    ("lone\udc80", "lone\\udc80"),                                      # a surrogate (print would raise)
+    ("line\nnext\ttab", "line next tab"),
+    ("é 中 😀 [bold]\u00a0x", "é 中 😀 [bold]\u00a0x"),                  # printable text stays as it is
+])
+def test_printable_escapes_control_format_and_bidi_characters(raw, shown):
+    assert P.printable(raw) == shown
+    assert P.printable(shown) == shown  # printing it again changes nothing
+    assert P.printable("x" * 100 + raw, 10) == "xxxxxxx..."
