@@ -36,8 +36,8 @@ per-seed means, which the targets' verdicts take into account.
 A variant whose run folder already holds a checkpoint at the full budget is not retrained (delete the
 folder to retrain), so an interrupted study can be rerun to finish. ``benchmarks/ship_default.py RUN``
 makes default weights of a run's best network on its synthetic validation set (never chosen on the
-real benchmarks). The default weights shipped in the package (see configs/default_model.yaml for how
-they were made) are scored on the same pairs as a row of their own; ``--from-json FILE`` keeps an earlier run's variants and baselines and only re-scores
+real benchmarks). The default weights shipped in the package (network 0 of the `general` pair; its
+recipe.json says how they were made) are scored on the same pairs as a row of their own; ``--from-json FILE`` keeps an earlier run's variants and baselines and only re-scores
 that row and rewrites the report.
 
 Writes ``OUT/accuracy.json`` (or ``--json``) and, with ``--markdown``, the Markdown report.

@@ -8,7 +8,8 @@ Every pair is re-recorded as by a camera of another contrast: each frame's devia
 intensity times the factor, clipped to [0, 1] (both frames alike, the ground truth unchanged), then scored
 as ``coteach eval`` scores it (``benchmarks/accuracy.py``'s datasets; the ones absent here are skipped and
 named). The networks: the default weights (unless ``--no-default``), each ``--checkpoint`` and each
-``--weights`` folder (one laid out as the default weights are: weights.pt, config.yaml, recipe.json); with
+``--weights`` folder (one laid out as the default weights are: config.yaml, recipe.json and weights.pt or a
+pair's network0.pt, network1.pt; network 0 is scored, as for the default weights); with
 ``--baseline`` an OpenCV method too, for scale. A flow network should be nearly indifferent to such a
 change; the default weights' recipe added its ``appearance`` stage after the networks of its first four
 stages were found not to be (docs/decisions.md). The synthetic pairs are the default weights' own

@@ -213,9 +213,15 @@ def shipped_score(validation: Validation) -> float | None:
     return validation.score(validation.tools.load(None, None).predict)[0]
 
 
-def shipped_sha256(tools: TaskTools | None = None) -> str | None:
+def shipped_sha256(tools: TaskTools | None = None) -> str | list[str] | None:
+    """The sha256 of the default weights shipped now: of weights.pt, or of every network of a pair (in order)."""
     recipe = (tools or tools_of("flow")).default_weights / "recipe.json"
-    return json.loads(recipe.read_text(encoding="utf-8")).get("sha256") if recipe.is_file() else None
+    if not recipe.is_file():
+        return None
+    data = json.loads(recipe.read_text(encoding="utf-8"))
+    if isinstance(data.get("networks"), list):
+        return [n.get("sha256") for n in data["networks"] if isinstance(n, dict)]
+    return data.get("sha256")
 
 
 if __name__ == "__main__":

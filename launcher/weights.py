@@ -1,5 +1,6 @@
 """``coteach weights``: the weights a task ships (``--weights NAME``, ``init_from: NAME``), one block each:
-its name, how many networks, how it was made and what it was measured to reach (its ``recipe.json``)."""
+its name, how many networks, how it was made (its ``recipe.json``'s ``command``: one command, or a list printed
+numbered in the order they ran) and what it was measured to reach."""
 from __future__ import annotations
 
 import argparse
@@ -22,7 +23,13 @@ def list_weights(args: argparse.Namespace) -> int:
               f"{folder}")
         if recipe.get("summary"):
             print(f"  {recipe['summary']}")
-        print(f"  made by: {recipe.get('command', '(not recorded)')}")
+        command = recipe.get("command", "(not recorded)")
+        if isinstance(command, list):      # a recipe of several commands, in the order they ran
+            print("  made by:")
+            for number, step in enumerate(command, 1):
+                print(f"    {number}. {step}")
+        else:
+            print(f"  made by: {command}")
         figures = recipe.get("figures") or {}
         if figures:
             print("  measured: " + ", ".join(_figure(name, values) for name, values in figures.items()

@@ -1,11 +1,15 @@
-# The shipped `general` pair: the second stage of the mixture recipe (configs/general_mixture.yaml is the
-# first). From the first stage's networks, each averaged over its checkpoints of the second half
-# (`coteach average runs/general_mixture --from-step 225 --out runs/general_mixture_avg`), the same mixture
-# again at half the learning rate, 400 steps; the shipped networks are each averaged over this stage's second
-# half in turn (`coteach average runs/general --from-step 225`). Why averaging: between checkpoints 25 steps
-# apart the networks' figures swing by up to 1.6x (batch 2, Adam); the mean of a trajectory's second half
-# sits in the flat middle of those swings (stochastic weight averaging, Izmailov et al. 2018).
-#   coteach launch --config configs/general.yaml --run-dir runs/general
+# The shipped `general` pair: rounds 2 and 3 of the mixture recipe (configs/general_mixture.yaml is round
+# 1). Each round starts from the previous round's networks, each averaged over its checkpoints of the second
+# half, and runs the same mixture again at half round 1's learning rate, 400 steps:
+#   coteach average runs/general_mixture --from-step 225 --out runs/general_mixture_avg
+#   coteach launch --config configs/general.yaml --run-dir runs/general                       # round 2
+#   coteach average runs/general --from-step 225 --out runs/general_avg
+#   coteach launch --config configs/general.yaml --run-dir runs/general2 --set init_from=runs/general_avg
+#   coteach average runs/general2 --from-step 225 --out runs/general2_avg                       # the shipped pair
+# (tools/ship_pair.py runs/general2_avg --averaged --name general). Why averaging: between checkpoints 25
+# steps apart the networks' figures swing by up to 1.6x (batch 2, Adam); the mean of a trajectory's second
+# half sits in the flat middle of those swings (stochastic weight averaging, Izmailov et al. 2018). The
+# rule (the last round's second half) was fixed before any figure was seen; BENCHMARKS.md "The `general` pair".
 task: flow
 seed: 0
 batch_size: 2

@@ -1,4 +1,5 @@
-# General weights that learned from real footage: the `general` pair fine-tuned by co-teaching on a
+# General weights that learned from real footage, round 1 of 3: the `synthetic` weights (shipped as
+# `general` before this recipe's pair took that name) fine-tuned by co-teaching on a
 # mixture of every real clip in ../shared/data/unlabelled and ../shared/video and the synthetic generator.
 #   coteach launch --config configs/general_mixture.yaml --run-dir runs/general_mixture
 # Sources and weights: KITTI driving (461 frames, 0.3), indoor and handheld (Middlebury's evaluation
@@ -7,7 +8,8 @@
 # real appearance (sensor noise, JPEG, shading, sky and road), the synthetic share keeps what only rendered
 # pairs teach (large and small motions of many objects; FlyingChairs got worse when KITTI alone was used).
 # Every real source holds back its last 10 % (the no-ground-truth report reads them). Batch 2 x 256x448,
-# 400 steps, lr 1e-4, self-supervision in the last quarter; from the shipped weights (peer 1 a perturbed copy).
+# 400 steps, lr 1e-4, self-supervision in the last quarter; from the shipped `synthetic` network (peer 1 a
+# perturbed copy). Rounds 2 and 3: configs/general.yaml.
 task: flow
 seed: 0
 batch_size: 2
@@ -35,7 +37,7 @@ runtime:
   curve: false
   keys_dir: null
   faults: []
-init_from: general
+init_from: synthetic
 model:
   fmm: true
   cmm: true

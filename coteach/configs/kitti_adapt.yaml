@@ -1,6 +1,7 @@
-# The `kitti` weights: the `general` pair adapted to real KITTI driving frames (no labels), as
-# `coteach adapt ../shared/data/unlabelled --sequences 'kitti_*'` does: two co-teaching peers from the
-# shipped networks (peer 1 a perturbed copy when the source holds one), the paper's full objective
+# The `kitti` weights: the `synthetic` weights (shipped as `general` until the mixture recipe's pair took
+# that name) adapted to real KITTI driving frames (no labels), as
+# `coteach adapt ../shared/data/unlabelled --sequences 'kitti_*' --weights synthetic` does: two co-teaching
+# peers from the shipped network (peer 1 a perturbed copy: the source holds one network), the paper's full objective
 # (FMM, CMM, the partner's occlusion maps filtered by R(T), self-supervision in the last quarter),
 # random 256x512 crops at the frames' native scale, batch 2, lr 1e-4, the last 10 % of every sequence
 # held back (never trained on; adapt's no-ground-truth report reads them). 280 steps.
@@ -32,7 +33,7 @@ runtime:
   curve: false
   keys_dir: null
   faults: []
-init_from: general
+init_from: synthetic
 model:
   fmm: true
   cmm: true

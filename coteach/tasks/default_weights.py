@@ -1,6 +1,6 @@
 """Weights shipped in the package, for any task: trained networks and how they were made.
 
-A shipped-weights folder (flow: ``coteach/tasks/flow/weights/<name>/``, e.g. ``general`` and ``kitti``;
+A shipped-weights folder (flow: ``coteach/tasks/flow/weights/<name>/``, e.g. ``general``, ``kitti`` and ``synthetic``;
 stereo: ``coteach/tasks/stereo/default_weights/``) holds
 
 - ``config.yaml``: the resolved config of the run that trained them (the network is rebuilt from it);
@@ -55,7 +55,8 @@ def read_recipe(folder: Path, missing: str = "") -> dict[str, Any]:
     path = folder / "recipe.json"
     if not path.is_file():
         raise CheckpointError(missing or (
-            f"{folder}: no default weights in this install (expected {path.name}, config.yaml and weights.pt); "
+            f"{folder}: no default weights in this install (expected {path.name}, config.yaml and the "
+            f"network files: weights.pt, or network0.pt, network1.pt, ... as recipe.json lists them); "
             f"pass --checkpoint RUN_DIR, or make them with benchmarks/ship_default.py RUN --out {folder}"))
     try:
         recipe = json.loads(path.read_text(encoding="utf-8"))
@@ -63,7 +64,8 @@ def read_recipe(folder: Path, missing: str = "") -> dict[str, Any]:
         raise CheckpointError(f"{path}: unreadable ({exc})") from None
     if not isinstance(recipe, dict) or not (isinstance(recipe.get("sha256"), str)
                                             or isinstance(recipe.get("networks"), list)):
-        raise CheckpointError(f"{path}: no sha256 of weights.pt in it (reinstall the package)")
+        raise CheckpointError(f"{path}: neither the sha256 of weights.pt nor a list of networks in it "
+                              f"(reinstall the package)")
     network_files(folder, recipe)
     return recipe
 
@@ -132,6 +134,8 @@ def save_default(run_dir: str | Path, peer: int, target: str | Path, recipe: dic
     manifest = manifest or read_latest(run_dir)
     model = weights if weights is not None else manifest.load_peer(run_dir, peer)["model"]
     target.mkdir(parents=True, exist_ok=True)
+    for stale in target.glob("*.pt"):       # a pair's network files: recipe.json will list weights.pt only
+        stale.unlink()
     sha = save_state(target / "weights.pt", {"model": model})
     shutil.copyfile(run_dir / "config.yaml", target / "config.yaml")
     full = {**recipe, "run_id": manifest.run_id, "step": manifest.step, "peer": peer, "sha256": sha}

@@ -22,20 +22,54 @@ DATA = Path(os.environ.get("COTEACH_DATA", ROOT.parent / "shared" / "data"))
 PAIR = DATA / "middlebury" / "other-data" / "RubberWhale"
 
 
+#: what one shipped-weights folder may weigh: a co-teaching pair of the paper's full network (2.4 M float32
+#: parameters, 9.3 MiB a network file, 18.6 MiB the pair) with its config and recipe, and a little room.
+#: One network used to be the bound (15 MiB); the default is a pair now (issue 31), and a folder of three
+#: networks, or a wider network, should be a decision of its own: the package ships every folder.
+MAX_FOLDER_BYTES = 20 * 2**20
+
+
 def test_the_package_ships_small_default_weights_with_their_recipe():
-    files = {p.name: p.stat().st_size for p in DEFAULT_DIR.iterdir()}
-    assert {"weights.pt", "config.yaml", "recipe.json"} <= set(files)
-    assert sum(files.values()) < 15 * 2**20
+    from coteach.tasks.default_weights import network_files
+    from coteach.tasks.flow.default_model import shipped
+
     recipe = json.loads((DEFAULT_DIR / "recipe.json").read_text())
-    assert recipe["command"].startswith("coteach launch") and "synthetic validation" in recipe["selected_by"]
+    files = {p.name: p.stat().st_size for p in DEFAULT_DIR.iterdir()}
+    networks = [path.name for path, _ in network_files(DEFAULT_DIR, recipe)]
+    assert networks == ["network0.pt", "network1.pt"]      # the default is a co-teaching pair
+    assert {*networks, "config.yaml", "recipe.json"} <= set(files)
+    for name, folder in shipped().items():
+        assert sum(p.stat().st_size for p in folder.iterdir()) < MAX_FOLDER_BYTES, name
+    commands = recipe["command"]
+    assert isinstance(commands, list) and all(c.startswith("coteach ") for c in commands)
+    assert commands[0].startswith("coteach launch --config configs/general_mixture.yaml")
+    assert commands[-1].startswith("coteach average") and "no ground truth" in recipe["selected_by"]
+    assert recipe["steps"] == list(range(225, 401, 25))    # each network the mean of the last round's second half
+
+
+def test_the_default_loads_both_networks_of_the_pair():
+    """Network 0 is what infer/eval/export use; network 1 (``--peer 1``) is the other co-teaching peer,
+    averaged over the same steps: different weights, the same architecture, both finite on a pair."""
+    from coteach.runtime.checkpoint import CheckpointError
+
+    zero, one = load_default(network=0), load_default(network=1)
+    a, b = zero.model.state_dict(), one.model.state_dict()
+    assert a.keys() == b.keys() and any(not torch.equal(a[k], b[k]) for k in a)
+    assert "network 1" in one.label and "default weights" in one.label
+    x, y = torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64)
+    with torch.no_grad():
+        assert all(torch.isfinite(predict_flow(t.model, x, y)).all() for t in (zero, one))
+    with pytest.raises(CheckpointError, match="holds 2 network"):
+        load_default(network=2)
 
 
 def test_default_weights_beat_zero_flow_on_middlebury_rubberwhale():
     """Middlebury RubberWhale (colour, GT known): finite flow of the input's shape, and an AEPE below
     zero flow's (the default weights are not on the zero-flow plateau). RubberWhale moves under 3 px, the
-    full network's weakest regime: measured 0.56 vs zero flow 1.26 (the stage-4 weights shipped before:
-    0.69; the stage-3 ones before them: 1.08; a single stage-4 checkpoint chosen on the large-motion
-    validation pairs alone: 1.37), so a
+    full network's weakest regime: measured 0.46 vs zero flow 1.26 for network 0 of the general pair
+    (network 1: 0.48; the synthetic weights, the default before it: 0.56; the stage-4 weights shipped
+    before those: 0.69; the stage-3 ones before them: 1.08; a single stage-4 checkpoint chosen on the
+    large-motion validation pairs alone: 1.37), so a
     default 20 % better than zero flow, as the 2-level network it replaced was."""
     if not PAIR.is_dir():
         pytest.skip(f"real Middlebury pair not found at {PAIR} (set COTEACH_DATA)")
@@ -59,8 +93,10 @@ SINTEL = DATA / "sintel" / "training"
 
 def test_the_default_weights_hold_their_flow_when_the_camera_s_contrast_rises():
     """Sintel alley_1 final re-recorded with 1.2x and 1.4x its contrast (benchmarks/appearance.py's change):
-    the AEPE stays within 1.75x of the pair's as recorded. Measured: 0.73 / 0.92 / 1.14 (1.57x); the
-    weights before the recipe's appearance stage 0.79 / 2.05 / 4.27 (5.4x; DIS fast 0.51 / 0.55 / 0.58)."""
+    the AEPE stays within 1.75x of the pair's as recorded. Measured for network 0 of the general pair:
+    0.55 / 0.75 / 0.85 (1.56x; network 1 0.52 / 0.67 / 0.77, 1.49x); the synthetic weights, the default
+    before it: 0.73 / 0.92 / 1.14 (1.57x); the weights before the synthetic recipe's appearance stage
+    0.79 / 2.05 / 4.27 (5.4x; DIS fast 0.51 / 0.55 / 0.58)."""
     if not (SINTEL / "final" / "alley_1").is_dir():
         pytest.skip(f"real Sintel alley_1 not found under {SINTEL} (set COTEACH_DATA)")
     sys.path.insert(0, str(ROOT / "benchmarks"))

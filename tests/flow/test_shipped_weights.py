@@ -24,23 +24,48 @@ def coteach(*args, timeout=300):
                           timeout=timeout, cwd=ROOT)
 
 
+SYNTHETIC = default_model.WEIGHTS_ROOT / "synthetic"   # the one single-network folder shipped
+
+
 def test_every_shipped_folder_lists_its_networks_and_general_comes_first():
     shipped = default_model.shipped()
-    assert next(iter(shipped)) == "general"
+    assert list(shipped) == ["general", "kitti", "synthetic"]
+    counts = {}
     for name, folder in shipped.items():
         recipe = json.loads((folder / "recipe.json").read_text())
         assert "command" in recipe and ("sha256" in recipe or len(recipe["networks"]) >= 1), name
+        counts[name] = len(recipe.get("networks", [None]))
+    assert counts == {"general": 2, "kitti": 2, "synthetic": 1}
 
 
-def test_init_from_general_starts_peer_0_from_the_shipped_network_and_peer_1_from_a_perturbed_copy(tmp_path):
+def test_init_from_general_starts_each_peer_from_its_network_of_the_pair(tmp_path):
+    """The default is a co-teaching pair: peer 0 starts from network 0 and peer 1 from network 1, as they
+    are (nothing perturbed: there is a network for every peer)."""
     from coteach.config import load_config
     from coteach.runtime.local import LocalRuntime
 
-    cfg = load_config(str(default_model.DEFAULT_DIR / "config.yaml"),
-                      ["init_from=general", "data.synthetic.height=64", "data.synthetic.width=64"])
+    cfg = load_config(str(SYNTHETIC / "config.yaml"), _tiny("general"))   # the same network as general's
     task = cfg.entry.build(cfg.task_config, cfg.run)
     shipped = task.shipped_networks("general")
-    assert len(shipped) == 1 and task.shipped_networks("nosuch") is None
+    assert len(shipped) == 2 and task.shipped_networks("nosuch") is None
+    rt = LocalRuntime(task, cfg.run, tmp_path / "run", run_id="r", config_hash="h")
+    for peer, network in zip(rt.peers, shipped):
+        weights = peer.model.state_dict()
+        for key, value in network["model"].items():
+            assert torch.equal(weights[key], value), key
+    assert any(not torch.equal(shipped[0]["model"][k], v) for k, v in shipped[1]["model"].items())
+
+
+def test_init_from_one_network_starts_peer_1_from_a_perturbed_copy(tmp_path):
+    """``init_from: synthetic`` (one network, the configs kitti_adapt and general_mixture start from it):
+    peer 0 starts from it, peer 1 from a copy with every weight tensor moved."""
+    from coteach.config import load_config
+    from coteach.runtime.local import LocalRuntime
+
+    cfg = load_config(str(SYNTHETIC / "config.yaml"), _tiny("synthetic"))
+    task = cfg.entry.build(cfg.task_config, cfg.run)
+    shipped = task.shipped_networks("synthetic")
+    assert len(shipped) == 1
     rt = LocalRuntime(task, cfg.run, tmp_path / "run", run_id="r", config_hash="h")
     w0, w1 = (p.model.state_dict() for p in rt.peers)
     for key, value in shipped[0]["model"].items():
@@ -50,15 +75,22 @@ def test_init_from_general_starts_peer_0_from_the_shipped_network_and_peer_1_fro
     assert len(moved) == sum(1 for v in shipped[0]["model"].values() if v.is_floating_point() and v.numel() > 1)
 
 
+def _tiny(init_from: str) -> list[str]:
+    """Overrides that start a run of the synthetic weights' config from ``init_from`` on small pairs."""
+    return [f"init_from={init_from}", "data.synthetic.height=64", "data.synthetic.width=64"]
+
+
 def test_weights_by_name_load_and_unknown_or_altered_ones_are_refused(tmp_path, monkeypatch):
     assert load_trained(None, weights="general").label.startswith("the default weights")
-    with pytest.raises(CheckpointError, match="unknown weights 'nosuch': the shipped ones are general"):
+    assert load_trained(None, weights="synthetic").label.startswith("the synthetic weights")
+    with pytest.raises(CheckpointError,
+                       match="unknown weights 'nosuch': the shipped ones are general, kitti, synthetic"):
         load_trained(None, weights="nosuch")
     with pytest.raises(CheckpointError, match="give one of them"):
         load_trained(str(tmp_path), weights="general")
     root = tmp_path / "weights"
     shutil.copytree(default_model.DEFAULT_DIR, root / "general")
-    shutil.copytree(default_model.DEFAULT_DIR, root / "altered")
+    shutil.copytree(SYNTHETIC, root / "altered")
     data = bytearray((root / "altered" / "weights.pt").read_bytes())
     data[-100] ^= 0xFF
     (root / "altered" / "weights.pt").write_bytes(bytes(data))
@@ -66,19 +98,21 @@ def test_weights_by_name_load_and_unknown_or_altered_ones_are_refused(tmp_path, 
     assert list(default_model.shipped()) == ["general", "altered"]
     with pytest.raises(CheckpointError, match="sha256 does not match"):
         load_trained(None, weights="altered")
+    with pytest.raises(CheckpointError, match="holds 2 network"):
+        load_trained(None, peer=2, weights="general")
     with pytest.raises(CheckpointError, match="holds 1 network"):
-        load_trained(None, peer=1, weights="general")
+        load_trained(None, peer=1, weights="altered")
 
 
 def test_a_pair_folder_gives_each_network_by_peer(tmp_path, monkeypatch):
     from coteach.runtime.checkpoint import load_state, save_state
     from coteach.tasks.default_weights import network_files, read_networks, read_recipe
 
-    state = load_state(default_model.DEFAULT_DIR / "weights.pt")
+    state = load_state(SYNTHETIC / "weights.pt")
     other = {"model": {k: v + 1 if v.is_floating_point() else v for k, v in state["model"].items()}}
     pair = tmp_path / "weights" / "pair"
     pair.mkdir(parents=True)
-    shutil.copyfile(default_model.DEFAULT_DIR / "config.yaml", pair / "config.yaml")
+    shutil.copyfile(SYNTHETIC / "config.yaml", pair / "config.yaml")
     entries = [{"file": f"network{i}.pt", "peer": i, "sha256": save_state(pair / f"network{i}.pt", s)}
                for i, s in enumerate((state, other))]
     (pair / "recipe.json").write_text(json.dumps({"command": "test", "networks": entries}))
@@ -117,7 +151,7 @@ def test_the_commands_take_weights_by_name(tmp_path):
         assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
         assert "unknown weights 'nosuch'" in p.stderr
     listing = coteach("weights")
-    assert listing.returncode == 0 and listing.stdout.startswith("general  (default): 1 network")
+    assert listing.returncode == 0 and listing.stdout.startswith("general  (default): 2 networks")
     for name in default_model.shipped():
         assert f"\n{name}" in "\n" + listing.stdout
 

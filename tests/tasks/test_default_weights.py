@@ -1,5 +1,6 @@
-"""The default-weights folder every task ships (coteach/tasks/default_weights.py): an altered weights
-file is refused before loading, a missing folder is a one-line error naming what to pass."""
+"""The default-weights folder every task ships (coteach/tasks/default_weights.py): an altered network
+file (a single weights.pt, or any network of a pair) is refused before loading, a missing folder is a
+one-line error naming what to pass."""
 from __future__ import annotations
 
 import shutil
@@ -7,6 +8,7 @@ import shutil
 import pytest
 
 from coteach.runtime.checkpoint import CheckpointError
+from coteach.tasks.default_weights import network_files, read_recipe
 from coteach.tasks.flow import default_model as flow_default
 from coteach.tasks.stereo import trained as stereo_default
 
@@ -20,10 +22,15 @@ def test_altered_default_weights_are_refused(task, tmp_path):
     shipped, load_default, missing = TASKS[task]
     folder = tmp_path / "weights"
     shutil.copytree(shipped, folder)
-    data = bytearray((folder / "weights.pt").read_bytes())
-    data[-100] ^= 0xFF
-    (folder / "weights.pt").write_bytes(bytes(data))
+    files = network_files(folder, read_recipe(folder))      # [weights.pt], or network0.pt, network1.pt, ...
+    for path, _ in files:
+        data = bytearray(path.read_bytes())
+        data[-100] ^= 0xFF
+        path.write_bytes(bytes(data))
     with pytest.raises(CheckpointError, match="sha256"):
         load_default(folder=folder)
+    if len(files) > 1:                                       # flow's default is a pair: each network is checked
+        with pytest.raises(CheckpointError, match="sha256"):
+            load_default(folder=folder, network=len(files) - 1)
     with pytest.raises(CheckpointError, match=missing):
         load_default(folder=tmp_path / "none")

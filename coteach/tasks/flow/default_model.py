@@ -1,7 +1,13 @@
-"""The AMFlow weights shipped in the package, by name: ``general`` (the default of ``coteach infer`` /
-``eval`` / ``export`` / ``adapt`` without ``--checkpoint``) and ``kitti`` (``general`` adapted to real
-KITTI driving frames), each a folder ``coteach/tasks/flow/weights/<name>/`` as
-coteach/tasks/default_weights.py describes (config.yaml, the networks, recipe.json with their sha256).
+"""The AMFlow weights shipped in the package, by name, each a folder ``coteach/tasks/flow/weights/<name>/``
+as coteach/tasks/default_weights.py describes (config.yaml, the networks, recipe.json with their sha256):
+
+- ``general``, the default of ``coteach infer`` / ``eval`` / ``export`` / ``adapt`` without
+  ``--checkpoint``: a co-teaching pair (network 0 unless ``--peer 1``) that learned from the real footage
+  here mixed with synthetic pairs (configs/general_mixture.yaml, then configs/general.yaml twice, each
+  network averaged over the second half of every round);
+- ``kitti``: ``synthetic`` adapted to real KITTI driving frames (a pair);
+- ``synthetic``: one network trained on synthetic renders only (configs/full_model.yaml), the default
+  until the ``general`` pair replaced it; ``kitti_adapt`` and ``general_mixture`` start from it.
 
 ``--weights NAME`` picks one on the command line and ``init_from: NAME`` starts a fine-tune from one;
 ``coteach weights`` lists them with their recipes and measured figures.

@@ -1,16 +1,16 @@
 task: flow
-seed: 1
-batch_size: 4
+seed: 0
+batch_size: 2
 schedule:
-  epochs: 3
-  epoch_size: 100
+  epochs: 8
+  epoch_size: 50
   tau: 0.8
   tk_fraction: 0.1
-  lambda2_max: 0.0
-  lambda2_start: 0.4
-  lambda2_ramp: 0.2
-  lr: 0.0001
-  lr_decay: 0.9
+  lambda2_max: 0.15
+  lambda2_start: 0.74
+  lambda2_ramp: 0.1
+  lr: 5.0e-05
+  lr_decay: 0.95
 runtime:
   kind: distributed
   peers: 2
@@ -18,7 +18,7 @@ runtime:
   threads: 1
   device: cpu
   pin_cores: true
-  checkpoint_every: 100
+  checkpoint_every: 25
   max_restarts: 2
   transport: ipc
   bind: null
@@ -33,7 +33,9 @@ runtime:
   curve: false
   keys_dir: null
   faults: []
-init_from: runs/full_model_c/stage4-polish
+init_from: runs/general_avg
+init_perturbation: 0.05
+init_new_parameters: false
 model:
   fmm: true
   cmm: true
@@ -75,40 +77,244 @@ loss:
   census_patch: 7
   fit_coarse_census: true
 data:
-  kind: synthetic
-  samples: 100000
+  kind: mixture
+  samples: 10000
   synthetic:
     height: 192
-    width: 320
+    width: 256
     layers: 3
-    max_translation: 30.0
+    max_translation: 8.0
     max_rotation_deg: 10.0
     scale_range:
     - 0.9
     - 1.1
-    background_motion: 80.0
-    motion_distribution: log
-    texture: images
-    texture_root: ../shared/data/frames
-    grey_fraction: 0.33
+    background_motion: 4.0
+    motion_distribution: uniform
+    texture: noise
+    texture_root: null
+    grey_fraction: 0.0
     contrast_range:
-    - 0.4
-    - 1.6
+    - 1.0
+    - 1.0
     gain_range:
-    - 0.7
-    - 1.3
+    - 1.0
+    - 1.0
     gamma_range:
-    - 0.7
-    - 1.4
-    blur_fraction: 0.5
+    - 1.0
+    - 1.0
+    blur_fraction: 0.0
     blur_sigma_max: 1.5
-    seed: 5
+    small_motion_fraction: 0.0
+    small_motion_factor: 0.125
+    dark_layer_fraction: 0.0
+    dark_gain_range:
+    - 0.08
+    - 0.4
+    seed: 0
   root: null
   resize: null
-  crop: null
+  crop:
+  - 256
+  - 448
   sintel_pass: clean
   split: training
   skip_bad: false
+  sequences: null
+  hold_back: 0.0
+  sources:
+  - name: kitti
+    weight: 0.3
+    data:
+      kind: frames
+      samples: 10000
+      synthetic:
+        height: 192
+        width: 256
+        layers: 3
+        max_translation: 8.0
+        max_rotation_deg: 10.0
+        scale_range:
+        - 0.9
+        - 1.1
+        background_motion: 4.0
+        motion_distribution: uniform
+        texture: noise
+        texture_root: null
+        grey_fraction: 0.0
+        contrast_range:
+        - 1.0
+        - 1.0
+        gain_range:
+        - 1.0
+        - 1.0
+        gamma_range:
+        - 1.0
+        - 1.0
+        blur_fraction: 0.0
+        blur_sigma_max: 1.5
+        small_motion_fraction: 0.0
+        small_motion_factor: 0.125
+        dark_layer_fraction: 0.0
+        dark_gain_range:
+        - 0.08
+        - 0.4
+        seed: 0
+      root: ../shared/data/unlabelled
+      resize: null
+      crop:
+      - 256
+      - 448
+      sintel_pass: clean
+      split: training
+      skip_bad: false
+      sequences:
+      - kitti_*
+      hold_back: 0.1
+      sources: []
+  - name: indoor
+    weight: 0.2
+    data:
+      kind: frames
+      samples: 10000
+      synthetic:
+        height: 192
+        width: 256
+        layers: 3
+        max_translation: 8.0
+        max_rotation_deg: 10.0
+        scale_range:
+        - 0.9
+        - 1.1
+        background_motion: 4.0
+        motion_distribution: uniform
+        texture: noise
+        texture_root: null
+        grey_fraction: 0.0
+        contrast_range:
+        - 1.0
+        - 1.0
+        gain_range:
+        - 1.0
+        - 1.0
+        gamma_range:
+        - 1.0
+        - 1.0
+        blur_fraction: 0.0
+        blur_sigma_max: 1.5
+        small_motion_fraction: 0.0
+        small_motion_factor: 0.125
+        dark_layer_fraction: 0.0
+        dark_gain_range:
+        - 0.08
+        - 0.4
+        seed: 0
+      root: ../shared/data/unlabelled
+      resize: null
+      crop:
+      - 256
+      - 448
+      sintel_pass: clean
+      split: training
+      skip_bad: false
+      sequences:
+      - middlebury_*
+      - handheld_*
+      hold_back: 0.1
+      sources: []
+  - name: dashcam
+    weight: 0.1
+    data:
+      kind: video
+      samples: 10000
+      synthetic:
+        height: 192
+        width: 256
+        layers: 3
+        max_translation: 8.0
+        max_rotation_deg: 10.0
+        scale_range:
+        - 0.9
+        - 1.1
+        background_motion: 4.0
+        motion_distribution: uniform
+        texture: noise
+        texture_root: null
+        grey_fraction: 0.0
+        contrast_range:
+        - 1.0
+        - 1.0
+        gain_range:
+        - 1.0
+        - 1.0
+        gamma_range:
+        - 1.0
+        - 1.0
+        blur_fraction: 0.0
+        blur_sigma_max: 1.5
+        small_motion_fraction: 0.0
+        small_motion_factor: 0.125
+        dark_layer_fraction: 0.0
+        dark_gain_range:
+        - 0.08
+        - 0.4
+        seed: 0
+      root: ../shared/video/dashcam_udacity_solidWhiteRight.mp4
+      resize: null
+      crop:
+      - 256
+      - 448
+      sintel_pass: clean
+      split: training
+      skip_bad: false
+      sequences: null
+      hold_back: 0.1
+      sources: []
+  - name: synthetic
+    weight: 0.4
+    data:
+      kind: synthetic
+      samples: 100000
+      synthetic:
+        height: 256
+        width: 448
+        layers: 3
+        max_translation: 30.0
+        max_rotation_deg: 10.0
+        scale_range:
+        - 0.9
+        - 1.1
+        background_motion: 80.0
+        motion_distribution: log
+        texture: images
+        texture_root: ../shared/data/frames
+        grey_fraction: 0.33
+        contrast_range:
+        - 0.4
+        - 1.6
+        gain_range:
+        - 0.7
+        - 1.3
+        gamma_range:
+        - 0.7
+        - 1.4
+        blur_fraction: 0.5
+        blur_sigma_max: 1.5
+        small_motion_fraction: 0.0
+        small_motion_factor: 0.125
+        dark_layer_fraction: 0.0
+        dark_gain_range:
+        - 0.08
+        - 0.4
+        seed: 8
+      root: null
+      resize: null
+      crop: null
+      sintel_pass: clean
+      split: training
+      skip_bad: false
+      sequences: null
+      hold_back: 0.0
+      sources: []
 augment:
   enabled: true
   flip: true
@@ -153,3 +359,4 @@ optim:
   weight_decay: 0.0
   grad_clip: 0.0
   modulation_lr_scale: 0.1
+  train_only: []
