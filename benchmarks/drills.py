@@ -13,7 +13,8 @@ fault kinds
     ``kill`` ``stop`` ``hang`` ``raise`` ``garbage``: peer 1 SIGKILLs / SIGSTOPs itself, spins, raises,
     or sends invalid and stale messages (``runtime.faults``, the peer's own drills);
     ``coordinator``: this script SIGKILLs ``coteach launch`` (coordinator and supervisor), then runs
-    ``coteach launch --resume``; ``ctrl_c``: this script sends SIGINT to ``coteach launch``, then resumes.
+    ``coteach launch --resume``; ``ctrl_c``, ``sigterm``: this script sends SIGINT / SIGTERM (Slurm's
+    time limit, a pod's eviction) to ``coteach launch``, then resumes.
 when
     ``before_ckpt``: step 4 (no checkpoint exists yet); ``ckpt_step``: step 10, right after the
     checkpoint of step 10 was committed; ``ckpt_ack``: while the peers write the checkpoint of step 10
@@ -77,7 +78,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 COTEACH = [sys.executable, "-m", "launcher.cli"]
-FAULTS = ("kill", "stop", "hang", "raise", "garbage", "coordinator", "ctrl_c")
+FAULTS = ("kill", "stop", "hang", "raise", "garbage", "coordinator", "ctrl_c", "sigterm")
 PEER_FAULTS = ("kill", "stop", "hang", "raise", "garbage")
 WHENS = ("before_ckpt", "ckpt_step", "ckpt_ack", "restore", "last_step")
 TRANSPORTS = ("ipc", "tcp")
@@ -306,7 +307,8 @@ def run_launcher_fault(cell: Cell, run_dir: Path) -> None:
     if hit is None:
         cell.note = "the trigger line never came"
     else:
-        launch.proc.send_signal(signal.SIGKILL if cell.fault == "coordinator" else signal.SIGINT)
+        launch.proc.send_signal({"coordinator": signal.SIGKILL, "ctrl_c": signal.SIGINT,
+                                 "sigterm": signal.SIGTERM}[cell.fault])
     cell.rc.append(launch.wait(timeout=300))
     cell.orphans += orphans(run_dir)
     resume_args = ["--resume", str(run_dir), "--no-live"]

@@ -16,6 +16,7 @@ from coteach.runtime.coordinator import RunFailed
 from coteach.runtime.config import ConfigError
 from coteach.runtime.protocol import printable
 from coteach.runtime.run_dir import RunDirError
+from coteach.runtime.sockets import raise_descriptor_limit
 from coteach.runtime.stop_signals import exit_status, raise_on_sigterm, signal_name
 from launcher import adapt as adapt_module, average as average_module, evaluate as evaluate_module
 from launcher import export as export_module
@@ -193,6 +194,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     raise_on_sigterm()  # outside a run's graceful stop, SIGTERM unwinds like Ctrl-C (exit 143)
+    raise_descriptor_limit()  # headroom for peers and checkpoints (docs/security.md, "Descriptors")
     try:
         if getattr(args, "config", None):  # a file, else a shipped config of that name
             from coteach.configs import resolve

@@ -23,6 +23,8 @@ import zmq
 from coteach.runtime.config import ConfigError
 from coteach.runtime.events import EventKind, RunEvent
 from coteach.runtime.schedule import StepPlan
+from coteach.runtime.sockets import connect_guarded
+from coteach.runtime.wire_guard import GuardLimits
 from launcher.console import ConsoleState, LiveConsole
 from launcher.launch import PlainLog
 from launcher.telemetry import MAX_BYTES, TOPIC, apply, parse_message
@@ -74,12 +76,18 @@ def monitor(args: argparse.Namespace) -> int:
     sock.setsockopt(zmq.MAXMSGSIZE, MAX_BYTES + 64)  # a bigger frame drops the connection (it reconnects)
     sock.setsockopt(zmq.RCVHWM, 1000)
     sock.setsockopt(zmq.SUBSCRIBE, TOPIC)
-    try:
-        sock.connect(address)
-    except zmq.ZMQError as exc:
+    guard = None
+    try:  # over TCP through a wire guard: a publisher can make this process hold one message at most
+        endpoint, guard = connect_guarded(address, GuardLimits(
+            max_frame_bytes=MAX_BYTES + 64, max_frames=2, max_message_bytes=MAX_BYTES + 128, max_connections=4),
+            20.0, "monitor")
+        sock.connect(endpoint)
+    except (zmq.ZMQError, OSError, ValueError) as exc:
         sock.close(0)
         ctx.term()
-        raise ConfigError(f"--connect {address!r}: {exc.strerror}") from None
+        if guard is not None:
+            guard.close()
+        raise ConfigError(f"--connect {address!r}: {getattr(exc, 'strerror', None) or exc}") from None
     state = ConsoleState(header={"telemetry": address, "run_dir": f"(waiting for telemetry from {address})"},
                          read_cores=False)
     live = sys.stdout.isatty() and not args.no_live
@@ -131,6 +139,8 @@ def monitor(args: argparse.Namespace) -> int:
     finally:
         sock.close(0)
         ctx.term()
+        if guard is not None:
+            guard.close()
     if end is not None:
         for line in end["summary"]:
             print(line, flush=True)

@@ -43,13 +43,13 @@ import zmq
 
 from coteach.runtime import protocol
 from coteach.runtime.config import ConfigError
-from coteach.runtime.coordinator import TELEMETRY_TOPIC, TELEMETRY_VERSION as VERSION
+from coteach.runtime.coordinator import TELEMETRY_VERSION as VERSION
 from coteach.runtime.events import EventError, RunEvent, fit, from_dict
 from coteach.runtime.local import RunObserver
 from coteach.runtime.metrics import RECORD_KEYS, json_safe
 from coteach.runtime.run_config import RuntimeConfig
 from coteach.runtime.schedule import StepPlan
-from coteach.runtime.sockets import telemetry_pub
+from coteach.runtime.sockets import TELEMETRY_TOPIC, bind_guarded, telemetry_guard_limits, telemetry_pub
 from launcher.console import ConsoleState, clean
 
 
@@ -99,15 +99,14 @@ class TelemetryPublisher(RunObserver):
         self.ctx = zmq.Context() if ctx is None else ctx
         # LINGER: the end message still goes out on close; MAXMSGSIZE: a PUB only receives subscriptions
         self.sock = telemetry_pub(self.ctx, sndhwm=1000, linger_ms=1000)
-        try:
-            self.sock.bind(bind)
+        try:  # a TCP port through a wire guard: only subscriptions to the topic get to the PUB
+            self.endpoint, self.guard = bind_guarded(self.sock, bind, telemetry_guard_limits(), 20.0, "telemetry")
         except zmq.ZMQError as exc:
             self.sock.close(0)
             if self._own_ctx:
                 self.ctx.term()
             raise ConfigError(f"runtime.telemetry_bind: cannot bind {bind!r} ({exc.strerror}); use e.g. "
                               f"tcp://0.0.0.0:5556 or tcp://127.0.0.1:*") from None
-        self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self.address = public_address(self.endpoint)
         self.publish_steps = True  # False while the Coordinator sends its own step messages on self.sock
         self._owner = threading.get_ident()
@@ -202,6 +201,8 @@ class TelemetryPublisher(RunObserver):
         self.sock.close()  # LINGER: what is queued still goes out (at most 1 s)
         if self._own_ctx:
             self.ctx.term()
+        if self.guard is not None:
+            self.guard.close(drain_s=1.0)  # and through the guard
 
 
 # ------------------------------------------------------------------------------------------ checking

@@ -11,15 +11,19 @@ Only files listed in a manifest, with matching sha256, are ever loaded.
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import io
 import json
 import os
 import re
 import tempfile
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping, TypeVar
+
+T = TypeVar("T")
 
 
 class CheckpointError(RuntimeError):
@@ -55,10 +59,36 @@ def make_dirs(path: str | os.PathLike) -> None:
         _fsync_dir(folder.parent)
 
 
+#: How long a checkpoint file operation waits out a full descriptor table (EMFILE) before it gives up.
+DESCRIPTOR_WAIT_S = 30.0
+
+
+def waiting_for_descriptors(operation: Callable[[], T], what: str) -> T:
+    """``operation()``, tried again while the process (EMFILE) or the host (ENFILE) has no descriptor
+    left, for up to DESCRIPTOR_WAIT_S: descriptors held by a burst of connections come back (the wire
+    guard closes idle ones), and a checkpoint must not be lost to them. Then one CheckpointError."""
+    deadline = time.monotonic() + DESCRIPTOR_WAIT_S
+    pause = 0.05
+    while True:
+        try:
+            return operation()
+        except OSError as exc:
+            if exc.errno not in (errno.EMFILE, errno.ENFILE) or time.monotonic() > deadline:
+                if exc.errno in (errno.EMFILE, errno.ENFILE):
+                    raise CheckpointError(f"{what}: no file descriptor free for {DESCRIPTOR_WAIT_S:.0f} s "
+                                          f"({exc.strerror}); raise the limit (ulimit -n)") from None
+                raise
+            time.sleep(pause)
+            pause = min(0.5, pause * 2)
+
+
 def atomic_write(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` via a temporary file in the same folder, fsync, rename, fsync dir
-    (and every folder made for it, into its parent)."""
-    path = Path(path)
+    (and every folder made for it, into its parent); waits out a full descriptor table."""
+    waiting_for_descriptors(lambda: _atomic_write(Path(path), data), str(path))
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
     make_dirs(path.parent)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -92,7 +122,7 @@ def save_state(path: str | os.PathLike, state: Mapping[str, Any]) -> str:
 def load_state(path: str | os.PathLike, sha256: str | None = None) -> dict[str, Any]:
     """Load a state file (tensors and plain data only: ``weights_only=True``), checking its hash."""
     try:
-        data = Path(path).read_bytes()
+        data = waiting_for_descriptors(Path(path).read_bytes, str(path))
     except FileNotFoundError:
         raise CheckpointError(f"{path}: checkpoint file not found") from None
     if sha256 is not None and sha256_bytes(data) != sha256:
@@ -205,4 +235,5 @@ def read_latest(run_dir: str | os.PathLike) -> Manifest:
     path = Path(run_dir) / "checkpoints" / "latest.json"
     if not path.exists():
         raise CheckpointError(f"{run_dir}: no committed checkpoint (expected {path})")
-    return Manifest.from_json(path.read_text(encoding="utf-8"), str(path))
+    text = waiting_for_descriptors(lambda: path.read_text(encoding="utf-8"), str(path))
+    return Manifest.from_json(text, str(path))

@@ -47,15 +47,14 @@ from coteach.runtime.sampler import StepInputs, StepSource
 from coteach.runtime.schedule import StepPlan, plan_step
 from coteach.runtime.steps import PeerOutcome, newest_commit, run_steps
 from coteach.runtime.stop_signals import GracefulStop, signal_name
-from coteach.runtime.sockets import CurveKeys, coordinator_socket, telemetry_pub
+from coteach.runtime.sockets import (TELEMETRY_TOPIC, CurveKeys, bind_guarded, coordinator_guard_limits,
+                                     coordinator_socket, telemetry_guard_limits, telemetry_pub)
 from coteach.runtime.task import Task
 from coteach.runtime.topology import mean_maps, teachers
 
 
 #: The telemetry message format (``"v"`` of every message; launcher/telemetry.py documents it).
 TELEMETRY_VERSION = 2
-#: The topic of every telemetry message (the first frame; monitors subscribe to it).
-TELEMETRY_TOPIC = b"telemetry"
 #: At most one REJECT per unknown routing id per this many seconds (or half the heartbeat interval, if
 #: shorter: a peer told to retry HELLOs again after one interval); the rest are dropped silently.
 REJECT_IVL_S = 1.0
@@ -78,6 +77,13 @@ def max_frame_bytes(task: Task, run: RunConfig) -> int:
         for s in spec.values():
             biggest = max(biggest, math.prod(s.shape) * protocol.DTYPES[s.dtype].itemsize)
     return biggest
+
+
+def teaching_map_count(task: Task, run: RunConfig) -> int:
+    """How many maps a peer's MAPS carries at most over the schedule."""
+    sched = run.schedule
+    return max(len(task.exchange_spec(run.batch_size, plan_step(sched, e * sched.epoch_size)))
+               for e in range(sched.epochs))
 
 
 class RunFailed(RuntimeError):
@@ -144,13 +150,18 @@ class Coordinator:
         self.n = rt.peers
         self._own_ctx = ctx is None  # CURVE: the caller's context, where its ZAP handler already runs
         self.ctx = zmq.Context() if ctx is None else ctx
-        self.sock = coordinator_socket(self.ctx, bind, self.n, rt.heartbeat_timeout_s,
-                                       max_frame_bytes(task, run), curve)
-        self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        max_frame = max_frame_bytes(task, run)
+        self.sock = coordinator_socket(self.ctx, bind, self.n, rt.heartbeat_timeout_s, max_frame, curve, bind=False)
+        self.guards = []  # WireGuards holding the TCP ports (coteach/runtime/wire_guard.py)
+        self.endpoint, guard = bind_guarded(self.sock, bind, coordinator_guard_limits(
+            self.n, max_frame, teaching_map_count(task, run)), rt.heartbeat_timeout_s, "coordinator")
+        self.guards.append(guard)
         self.pub = None
         if telemetry_bind:
             self.pub = telemetry_pub(self.ctx, sndhwm=100, linger_ms=0)
-            self.pub.bind(telemetry_bind)
+            _, guard = bind_guarded(self.pub, telemetry_bind, telemetry_guard_limits(), rt.heartbeat_timeout_s,
+                                    "telemetry")
+            self.guards.append(guard)
         self.source = StepSource(task, run.seed, run.batch_size, run.schedule.epoch_size)
         self.slots: dict[int, Slot] = {}
         self.by_id: dict[bytes, Slot] = {}
@@ -243,18 +254,25 @@ class Coordinator:
         finally:
             log.close()
             result.wall_s = time.perf_counter() - t_run
+            for guard in self.guards:  # connections the wire guards cut, by cause
+                for code, count in (guard.counts.items() if guard is not None else ()):
+                    if code != "connections":
+                        self.rejected[f"wire_{code}"] = count
             result.rejected = dict(self.rejected)
             if self.rejected:
                 self.observer.on_event(RunEvent.of(EventKind.REJECTED_COUNTS,
                                                    counts=dict(sorted(self.rejected.items()))))
 
     def close(self) -> None:
-        # a short linger lets the last STOPs reach peers that are still connected
+        # a short linger lets the last STOPs reach peers that are still connected (through a guard too)
         self.sock.close(linger=500)
         if self.pub is not None:
             self.pub.close(0)
         if self._own_ctx:
             self.ctx.term()
+        for guard in self.guards:
+            if guard is not None:
+                guard.close()
 
     # -- membership -------------------------------------------------------------------------------
     def _forget_peers(self) -> None:

@@ -24,6 +24,7 @@ The task is built from the config text of WELCOME by a ``build`` callable suppli
 """
 from __future__ import annotations
 
+import math
 import os
 import signal
 import socket as pysocket
@@ -44,7 +45,8 @@ from coteach.runtime.checkpoint import CheckpointError, load_state, save_state
 from coteach.runtime.device import offered_device, peer_device
 from coteach.runtime.run_config import RunConfig, peer_seed
 from coteach.runtime.schedule import plan_step
-from coteach.runtime.sockets import CurveKeys, peer_socket
+from coteach.runtime.sockets import (CurveKeys, connect_guarded, joining_peer_guard_limits, peer_guard_limits,
+                                     peer_socket)
 from coteach.runtime.stop_signals import STOP_SIGNALS, exit_status, signal_name
 from coteach.runtime.task import ArraySpec, Task, TaskPeer
 from coteach.runtime.warm_start import shipped_networks_of, warm_start
@@ -125,9 +127,9 @@ def inject_fault(kind: str) -> None:
 class Heartbeat(threading.Thread):
     """Sends PING on its own DEALER (routing id ``<data id>/hb``) every interval."""
 
-    def __init__(self, ctx: zmq.Context, opts: PeerOptions, routing_id: bytes):
+    def __init__(self, ctx: zmq.Context, opts: PeerOptions, routing_id: bytes, endpoint: str):
         super().__init__(daemon=True, name="coteach-heartbeat")
-        self.sock = peer_socket(ctx, opts.connect, routing_id + b"/hb",
+        self.sock = peer_socket(ctx, endpoint, routing_id + b"/hb",
                                 opts.heartbeat_timeout_s, opts.curve,
                                 max_frame=protocol.MAX_HEADER_BYTES)  # it is sent nothing
         self.ivl = opts.heartbeat_ivl_s
@@ -153,7 +155,11 @@ class PeerProcess:
         self.ctx = zmq.Context()
         nonce = uuid.uuid4().hex[:8]
         self.routing_id = f"{pysocket.gethostname()[:40]}:{os.getpid()}:{nonce}".encode()
-        self.sock = peer_socket(self.ctx, opts.connect, self.routing_id,
+        # over TCP through a wire guard (coteach/runtime/wire_guard.py): what a coordinator (or whoever
+        # answers at its address) sends is bounded by a WELCOME's size, then the protocol's, then the task's
+        self.endpoint, self.guard = connect_guarded(opts.connect, joining_peer_guard_limits(),
+                                                    opts.heartbeat_timeout_s, f"peer-{nonce}")
+        self.sock = peer_socket(self.ctx, self.endpoint, self.routing_id,
                                 opts.heartbeat_timeout_s, opts.curve)
         # IMMEDIATE: with the coordinator gone a send would block for ever; bounded, it raises zmq.Again
         self.sock.setsockopt(zmq.SNDTIMEO, int(max(1.0, 2 * opts.heartbeat_timeout_s) * 1000))
@@ -229,7 +235,7 @@ class PeerProcess:
             raise SystemExit(self._fail(EXIT_PROTOCOL, f"expected WELCOME, got {msg.kind}"))
         self.rank = msg.fields["rank"]
         self.incarnation = msg.fields["incarnation"]
-        self.heartbeat = Heartbeat(self.ctx, self.opts, self.routing_id)
+        self.heartbeat = Heartbeat(self.ctx, self.opts, self.routing_id, self.endpoint)
         self.heartbeat.start()  # before the (possibly slow) task build: the coordinator is watching
         self.task, self.run = self.build(msg.fields["config"])
         rt = self.run.runtime
@@ -241,6 +247,8 @@ class PeerProcess:
         core = pin_to_core(self.rank) if rt.pin_cores else None
         device = peer_device(rt.device, self._device_index(self.rank))
         self.peer = self.task.make_peer(self.rank, peer_seed(self.run.seed, self.rank), device)
+        if self.guard is not None:  # now the task says what the coordinator may send: STEP and TEACH
+            self.guard.set_limits(peer_guard_limits(*step_bounds(self.task, self.run)))
         if self.run.init_from:
             warm_start(self.peer, self.run.init_from, self.rank, self.run.init_new_parameters,
                        shipped_networks_of(self.task), self.run.seed, self.run.init_perturbation)
@@ -373,6 +381,22 @@ class PeerProcess:
             self.heartbeat.join(timeout=2)
         self.sock.close(0)
         self.ctx.term()
+        if self.guard is not None:
+            self.guard.close()
+
+
+def step_bounds(task: Task, run: RunConfig) -> tuple[int, int]:
+    """The largest frame and the largest message a coordinator sends a peer of this run: a STEP (the batch
+    and theta) or a TEACH (the maps), over the schedule, or a header; WELCOME's config frame."""
+    sched, bs = run.schedule, run.batch_size
+    frame = message = protocol.MAX_HEADER_BYTES + protocol.MAX_CONFIG_BYTES
+    for epoch in range(sched.epochs):
+        plan = plan_step(sched, epoch * sched.epoch_size)
+        for spec in ({**task.batch_spec(bs), **task.theta_spec(bs)}, task.exchange_spec(bs, plan)):
+            sizes = [math.prod(s.shape) * protocol.DTYPES[s.dtype].itemsize for s in spec.values()]
+            frame = max(frame, *sizes, 0)
+            message = max(message, protocol.MAX_HEADER_BYTES + sum(sizes))
+    return frame, message
 
 
 def _reason(msg: protocol.Message) -> str:

@@ -46,6 +46,7 @@ from pathlib import Path
 import zmq
 
 from coteach.runtime import protocol
+from coteach.runtime.wire_guard import GuardLimits, WireGuard, tcp_address
 
 #: The largest frame a peer accepts: one array, WELCOME's config or a header (MAXMSGSIZE is per frame).
 PEER_MAX_FRAME = max(protocol.MAX_ARRAY_BYTES, protocol.MAX_CONFIG_BYTES, protocol.MAX_HEADER_BYTES)
@@ -53,6 +54,14 @@ PEER_MAX_FRAME = max(protocol.MAX_ARRAY_BYTES, protocol.MAX_CONFIG_BYTES, protoc
 ZAP_DOMAIN = "coteach"
 #: What a telemetry PUB socket may receive: a subscription (ZMTP 3.0: one byte plus the topic).
 TELEMETRY_MAX_SUBSCRIPTION = 256
+#: The topic of every telemetry message (its first frame; a monitor subscribes to it).
+TELEMETRY_TOPIC = b"telemetry"
+#: Connections to a coordinator's TCP port beyond its peers' two each (strangers, reconnects), and to a
+#: telemetry port (monitors); more are closed at once (coteach/runtime/wire_guard.py).
+STRANGER_CONNECTIONS = 32
+MONITOR_CONNECTIONS = 64
+#: A connection that has not finished its ZMTP handshake after this long is closed (its descriptor back).
+HANDSHAKE_TIMEOUT_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -78,9 +87,10 @@ def _retransmit_limit(sock: zmq.Socket, timeout_s: float) -> None:
 
 
 def coordinator_socket(ctx: zmq.Context, endpoint: str, peers: int, timeout_s: float, max_frame: int,
-                       curve: CurveKeys | None = None) -> zmq.Socket:
+                       curve: CurveKeys | None = None, bind: bool = True) -> zmq.Socket:
     """The coordinator's ROUTER. ``max_frame``: the largest frame a peer legitimately sends (its
-    biggest teaching map, at least a header); ``timeout_s``: how long a blocking send may wait."""
+    biggest teaching map, at least a header); ``timeout_s``: how long a blocking send may wait;
+    ``bind=False``: the caller binds it (:func:`bind_guarded`)."""
     sock = ctx.socket(zmq.ROUTER)
     sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
     # ROUTER_HANDOVER: a new connection with a routing id in use takes it over (and the messages sent
@@ -95,6 +105,7 @@ def coordinator_socket(ctx: zmq.Context, endpoint: str, peers: int, timeout_s: f
     # Without CURVE the port is the only gate, and handover lets a reconnect take its id back at once.
     sock.setsockopt(zmq.ROUTER_HANDOVER, 0 if curve is not None else 1)
     sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.HANDSHAKE_IVL, int(HANDSHAKE_TIMEOUT_S * 1000))  # an unfinished handshake ends
     sock.setsockopt(zmq.SNDHWM, max(16, 8 * peers))
     sock.setsockopt(zmq.RCVHWM, max(16, 8 * peers))
     sock.setsockopt(zmq.MAXMSGSIZE, max(int(max_frame), protocol.MAX_HEADER_BYTES))
@@ -107,14 +118,35 @@ def coordinator_socket(ctx: zmq.Context, endpoint: str, peers: int, timeout_s: f
         sock.setsockopt(zmq.CURVE_PUBLICKEY, curve.public)
         sock.setsockopt(zmq.ZAP_DOMAIN, ZAP_DOMAIN.encode())
         sock.setsockopt(zmq.ZAP_ENFORCE_DOMAIN, 1)  # no ZAP handler: no connection (never allow-all)
-    sock.bind(endpoint)
+    if bind:
+        sock.bind(endpoint)
     return sock
+
+
+def coordinator_guard_limits(peers: int, max_frame: int, max_maps: int) -> GuardLimits:
+    """What one connection to the coordinator's port may send (coteach/runtime/wire_guard.py): frames as
+    MAXMSGSIZE, a message of a header and the task's maps (MAPS; a member's bad message is one more frame
+    or a map of another dtype: still whole, so the coordinator counts it), two connections a peer (data,
+    heartbeat) and STRANGER_CONNECTIONS more."""
+    return GuardLimits(max_frame_bytes=max_frame, max_frames=protocol.MAX_ARRAYS + 1,
+                       max_message_bytes=protocol.MAX_HEADER_BYTES + (max_maps + 1) * max_frame,
+                       max_connections=2 * peers + STRANGER_CONNECTIONS, handshake_timeout_s=HANDSHAKE_TIMEOUT_S)
+
+
+def telemetry_guard_limits() -> GuardLimits:
+    """What one connection to a telemetry port may send: subscriptions to the telemetry topic (what
+    ``coteach monitor`` sends), a few; a plain PUB would keep every topic a stranger sends."""
+    return GuardLimits(max_frame_bytes=TELEMETRY_MAX_SUBSCRIPTION, max_frames=1,
+                       max_message_bytes=TELEMETRY_MAX_SUBSCRIPTION, max_connections=MONITOR_CONNECTIONS,
+                       handshake_timeout_s=HANDSHAKE_TIMEOUT_S, subscribe_topic=TELEMETRY_TOPIC,
+                       max_subscriptions=16)
 
 
 def telemetry_pub(ctx: zmq.Context, sndhwm: int, linger_ms: int) -> zmq.Socket:
     """A telemetry PUB socket (not bound yet): it only ever receives subscriptions, so MAXMSGSIZE is tiny."""
     sock = ctx.socket(zmq.PUB)
     sock.setsockopt(zmq.SNDHWM, sndhwm)
+    sock.setsockopt(zmq.HANDSHAKE_IVL, int(HANDSHAKE_TIMEOUT_S * 1000))  # an unfinished handshake ends
     sock.setsockopt(zmq.LINGER, linger_ms)
     sock.setsockopt(zmq.MAXMSGSIZE, TELEMETRY_MAX_SUBSCRIPTION)
     return sock
@@ -127,6 +159,7 @@ def peer_socket(ctx: zmq.Context, endpoint: str, routing_id: bytes, timeout_s: f
     sock = ctx.socket(zmq.DEALER)
     sock.setsockopt(zmq.ROUTING_ID, routing_id)
     sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.HANDSHAKE_IVL, int(HANDSHAKE_TIMEOUT_S * 1000))  # an unfinished handshake ends
     sock.setsockopt(zmq.IMMEDIATE, 1)
     sock.setsockopt(zmq.MAXMSGSIZE, max_frame)
     sock.setsockopt(zmq.RECONNECT_IVL, 100)
@@ -140,6 +173,72 @@ def peer_socket(ctx: zmq.Context, endpoint: str, routing_id: bytes, timeout_s: f
         sock.setsockopt(zmq.CURVE_SECRETKEY, curve.secret)
     sock.connect(endpoint)
     return sock
+
+
+def bind_guarded(sock: zmq.Socket, endpoint: str, limits: GuardLimits, timeout_s: float,
+                 name: str) -> tuple[str, WireGuard | None]:
+    """Bind ``sock`` at ``endpoint``: a TCP endpoint (reachable by strangers) through a
+    :class:`~coteach.runtime.wire_guard.WireGuard` that holds the port while ``sock`` listens in a private
+    folder; anything else directly. Returns the endpoint to connect to and the guard (close it after
+    ``sock``). A port that cannot be bound raises zmq.ZMQError, as a plain bind does."""
+    if not endpoint.startswith("tcp://") or ";" in endpoint:
+        sock.bind(endpoint)
+        return sock.getsockopt_string(zmq.LAST_ENDPOINT), None
+    path = str(private_ipc_dir() / name)
+    sock.bind(f"ipc://{path}")
+    try:
+        guard = WireGuard(tcp_address(endpoint), path, limits, tcp_timeout_s=timeout_s, name=f"guard-{name}")
+    except (OSError, ValueError) as exc:
+        sock.unbind(f"ipc://{path}")
+        raise zmq.ZMQError(getattr(exc, "errno", None) or zmq.EINVAL,
+                           getattr(exc, "strerror", None) or str(exc)) from None
+    guard.start()
+    host, port = guard.address[0], guard.address[1]
+    return f"tcp://{f'[{host}]' if ':' in host else host}:{port}", guard
+
+
+def connect_guarded(endpoint: str, limits: GuardLimits, timeout_s: float, name: str) -> tuple[str, WireGuard | None]:
+    """Where a socket that should reach ``endpoint`` connects: for a TCP endpoint, a
+    :class:`~coteach.runtime.wire_guard.WireGuard` in a private folder that dials it for every connection
+    and reads what the remote side sends (close it after the socket); else ``endpoint`` itself."""
+    if not endpoint.startswith("tcp://") or ";" in endpoint:
+        return endpoint, None
+    path = str(private_ipc_dir() / name)
+    guard = WireGuard(path, tcp_address(endpoint), limits, remote="target", tcp_timeout_s=timeout_s,
+                      name=f"guard-{name}")
+    guard.start()
+    return f"ipc://{path}", guard
+
+
+def peer_guard_limits(max_frame: int, max_message: int, then: GuardLimits | None = None) -> GuardLimits:
+    """What a coordinator may send one of a peer's connections (a message of at most ``max_message``
+    bytes in frames of at most ``max_frame``; ``then``: the limits after the first message)."""
+    return GuardLimits(max_frame_bytes=max_frame, max_frames=protocol.MAX_ARRAYS + 1, max_message_bytes=max_message,
+                       max_connections=8, handshake_timeout_s=HANDSHAKE_TIMEOUT_S, then=then)
+
+
+def joining_peer_guard_limits() -> GuardLimits:
+    """A joining peer's: its first message is a WELCOME (a header and the config) or a REJECT; after it,
+    until the task is built and says what a STEP holds (:meth:`WireGuard.set_limits`), the protocol's own
+    bounds (a frame: one array; a message: MAX_MESSAGE_BYTES)."""
+    welcome = protocol.MAX_HEADER_BYTES + protocol.MAX_CONFIG_BYTES
+    return peer_guard_limits(welcome, welcome, then=peer_guard_limits(PEER_MAX_FRAME, protocol.MAX_MESSAGE_BYTES))
+
+
+def raise_descriptor_limit(target: int = 65536) -> int:
+    """Raise this process's soft descriptor limit towards ``target`` (never above the hard limit), for
+    headroom beyond what connections take: peers, checkpoint files, datasets. Returns the soft limit."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    wanted = target if hard == resource.RLIM_INFINITY else min(target, hard)
+    if soft != resource.RLIM_INFINITY and soft < wanted:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (wanted, hard))
+            soft = wanted
+        except (ValueError, OSError):  # a container may refuse; the guard's cap still holds
+            pass
+    return soft
 
 
 def private_ipc_dir() -> Path:

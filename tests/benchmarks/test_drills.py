@@ -106,6 +106,6 @@ def test_a_budget_runs_a_prefix_of_the_matrix_and_names_the_cells_it_left_out(mo
     report = json.loads(out[-1])
     matrix = drills.matrix()
     assert [c.fault + "/" + c.when for c in ran] == [c.fault + "/" + c.when for c in matrix[:3]]
-    assert len(report["cells"]) == 3 and len(report["not_run"]) == len(matrix) - 3 == 137
+    assert len(report["cells"]) == 3 and len(report["not_run"]) == len(matrix) - 3 == 157  # 8 x 5 x 2 x 2 - 3
     assert report["not_run"][0] == "/".join((matrix[3].fault, matrix[3].when, matrix[3].transport, matrix[3].topology))
-    assert rc == 1 and "137 cells not run (--budget-s 25)" in out[-2]
+    assert rc == 1 and "157 cells not run (--budget-s 25)" in out[-2]

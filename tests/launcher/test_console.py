@@ -263,7 +263,8 @@ def test_a_subscriber_rebuilds_the_same_console_from_a_publisher():
     assert [r[3] for r in rows] == [cores_of(os.getpid())] * 3  # the publisher's cores
 
 
-def test_monitor_drops_bad_messages_and_ends_with_the_run(capsys):
+def _publisher_and_monitor(*flags: str):
+    """A PUB on a TCP port and `coteach monitor` on it in a thread: (ctx, pub, thread, result)."""
     from launcher.cli import main
 
     ctx = zmq.Context()
@@ -272,8 +273,13 @@ def test_monitor_drops_bad_messages_and_ends_with_the_run(capsys):
     port = pub.bind_to_random_port("tcp://127.0.0.1")
     result = {}
     thread = threading.Thread(target=lambda: result.setdefault(
-        "rc", main(["monitor", "--connect", f"tcp://127.0.0.1:{port}", "--timeout", "20"])), daemon=True)
+        "rc", main(["monitor", "--connect", f"tcp://127.0.0.1:{port}", "--timeout", "20", *flags])), daemon=True)
     thread.start()
+    return ctx, pub, thread, result
+
+
+def test_monitor_drops_bad_messages_and_ends_with_the_run(capsys):
+    ctx, pub, thread, result = _publisher_and_monitor()
     run = {"v": 2, "type": "run", "run_id": "abc123", "header": HEADER, "first_step": 0, "last_step": 10,
            "steps_done": 0, "status": "running", "elapsed_s": 1.0, "incarnation": 0,
            "peers": [{"rank": 0, "status": "running", "pid": 1, "host": "h", "device": "cpu", "core": "3"}],
@@ -389,16 +395,7 @@ def test_a_monitor_fed_hostile_messages_draws_them_literally():
 
 
 def test_coteach_monitor_prints_hostile_text_literally(capsys):
-    from launcher.cli import main
-
-    ctx = zmq.Context()
-    pub = ctx.socket(zmq.PUB)
-    pub.setsockopt(zmq.LINGER, 0)
-    port = pub.bind_to_random_port("tcp://127.0.0.1")
-    result = {}
-    thread = threading.Thread(target=lambda: result.setdefault(
-        "rc", main(["monitor", "--connect", f"tcp://127.0.0.1:{port}", "--timeout", "20", "--no-live"])), daemon=True)
-    thread.start()
+    ctx, pub, thread, result = _publisher_and_monitor("--no-live")
     try:
         deadline = time.monotonic() + 20
         while thread.is_alive():

@@ -128,3 +128,50 @@ def unfinished_message(endpoint: str, socket_type: bytes, total: int, frame: int
     except OSError:  # the other side cut the connection: what a bound does
         pass
     return sock, sent
+
+
+class HostileServer(threading.Thread):
+    """A ZMTP 3.0 "server" on a TCP port of this host that answers every connection with its greeting, a
+    READY as ``socket_type``, then frames of ``frame`` bytes with the MORE flag and never a last one, up
+    to ``total`` bytes (issue 29's second attack from the other side: a publisher against a monitor, an
+    impostor coordinator against a worker). ``sent`` holds what each connection took before it ended."""
+
+    def __init__(self, socket_type: bytes, frame: int = 60_000, total: int = 248 * 1024 * 1024):
+        import socket
+
+        super().__init__(daemon=True, name="hostile-server")
+        self.socket_type, self.frame, self.total = socket_type, frame, total
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.endpoint = f"tcp://127.0.0.1:{self.listener.getsockname()[1]}"
+        self.sent: list[int] = []
+        self.stopped = threading.Event()
+
+    def run(self) -> None:
+        import struct
+
+        from tests.runtime.zmtp_wire import GREETING, _property, zmtp_frame
+
+        self.listener.settimeout(0.2)
+        chunk = (bytes([0x03]) + struct.pack(">Q", self.frame) + bytes(self.frame)) * 16
+        while not self.stopped.is_set():
+            try:
+                conn, _ = self.listener.accept()
+            except OSError:
+                continue
+            sent = 0
+            try:
+                conn.sendall(GREETING + zmtp_frame(b"\x05READY" + _property(b"Socket-Type", self.socket_type),
+                                                   command=True))
+                while sent < self.total and not self.stopped.is_set():
+                    conn.sendall(chunk)
+                    sent += len(chunk)
+            except OSError:
+                pass
+            finally:
+                conn.close()
+                self.sent.append(sent)
+
+    def close(self) -> None:
+        self.stopped.set()
+        self.join(timeout=5)
+        self.listener.close()

@@ -5,6 +5,7 @@ same by a stranger finishes its run with the clean run's trace. Derandomized: th
 same on every run, so it cannot flake; the counts keep it to seconds."""
 from __future__ import annotations
 
+import struct
 import tempfile
 import threading
 import tracemalloc
@@ -21,7 +22,9 @@ from coteach.runtime import protocol
 from coteach.runtime.events import EventKind
 from coteach.runtime.metrics import read_metrics
 from coteach.runtime.task import ArraySpec
+from coteach.runtime.wire_guard import GuardLimits, GuardViolation, ZmtpReader
 from tests.runtime.strangers import huge_dim_maps
+from tests.runtime.zmtp_wire import GREETING, READY
 from tests.runtime.test_distributed import Recorder, losses, run_distributed, run_local, toy_config
 
 SHA = "a" * 64
@@ -146,6 +149,60 @@ def test_decode_returns_a_message_or_raises_protocol_error(frames, kinds, with_s
 @given(messages())
 def test_decode_stranger_returns_a_hello_or_raises_protocol_error(frames):
     _bounded(lambda: protocol.decode_stranger(frames))
+
+
+# --------------------------------------------------------------------------------------------------
+# The wire guard's reading of a ZMTP stream: multipart and subscription frames
+
+_GUARD = GuardLimits(max_frame_bytes=4096, max_frames=4, max_message_bytes=8192, subscribe_topic=None)
+_SUB_GUARD = GuardLimits(max_frame_bytes=256, max_frames=1, max_message_bytes=256, subscribe_topic=b"telemetry",
+                         max_subscriptions=4)
+
+
+@st.composite
+def zmtp_frames(draw):
+    """A run of ZMTP frames after a valid greeting and READY: any flags, sizes near the limits, data or
+    commands (subscriptions among them), the body cut anywhere."""
+    frames = []
+    for _ in range(draw(st.integers(0, 12))):
+        flags = draw(st.sampled_from([0x00, 0x01, 0x02, 0x03, 0x04, 0x06, 0x05, 0x08, 0xFF]))
+        body = draw(st.one_of(st.binary(max_size=300),
+                              st.sampled_from([b"\x01telemetry", b"\x00", b"\x01tele", b"\x01" + b"x" * 200,
+                                               b"\x09SUBSCRIBE", b"\x09SUBSCRIBEtelemetry", b"\x06CANCEL",
+                                               b"\x04PING\x00\x00", b"\x05READY", b"\x07MESSAGE" + bytes(40)])))
+        size = draw(st.one_of(st.just(len(body)), st.integers(0, 2**64 - 1)))
+        head = bytes([flags]) + (struct.pack(">Q", size) if flags & 0x02 else bytes([size & 0xFF]))
+        frames.append(head + body)
+    return b"".join(frames)[: draw(st.integers(0, 10_000))]
+
+
+@FAST
+@given(zmtp_frames(), st.booleans(), st.integers(1, 64))
+def test_the_guard_reads_any_stream_with_a_verdict_and_bounded_state(stream, subscriptions, piece):
+    """Whatever follows the handshake, fed in any pieces: no exception but GuardViolation, and the reader
+    never holds more than one command's bytes (data is counted, never kept)."""
+    reader = ZmtpReader(_SUB_GUARD if subscriptions else _GUARD)
+    reader.feed(GREETING + READY)
+    try:
+        for i in range(0, len(stream), piece):
+            reader.feed(stream[i:i + piece])
+            assert len(reader._buf) <= 4096
+    except GuardViolation as exc:
+        assert exc.code in {"framing", "command_size", "order", "frame_size", "message_size", "subscription",
+                            "subscriptions", "command", "greeting"}
+
+
+@FAST
+@given(st.lists(st.lists(st.binary(max_size=2000), min_size=1, max_size=4), max_size=8))
+def test_messages_within_the_limits_always_pass(messages):
+    """Multipart messages of at most max_frames frames and max_message_bytes bytes never trip the guard."""
+    reader = ZmtpReader(_GUARD)
+    reader.feed(GREETING + READY)
+    for message in messages:
+        for i, frame in enumerate(message):
+            more = 0x01 if i < len(message) - 1 else 0x00
+            head = bytes([more | 0x02]) + struct.pack(">Q", len(frame)) if len(frame) > 255 else bytes([more, len(frame)])
+            reader.feed(head + frame)
 
 
 def test_decode_survives_frames_that_are_not_buffers():

@@ -89,6 +89,169 @@ def test_a_stranger_flooding_hellos_without_reading_neither_hangs_nor_aborts_the
     assert "version" in log and "reject_limited" in log  # counted, and most REJECTs never sent
 
 
+def _rss_mib(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as fh:
+        return next(int(line.split()[1]) for line in fh if line.startswith("VmRSS")) / 1024
+
+
+def _descriptors(pid: int) -> int:
+    return len(os.listdir(f"/proc/{pid}/fd"))
+
+
+def _guarded_attack(tmp_path, clean_trace, attack, *extra: str, limit_fds: int | None = None) -> tuple[str, dict]:
+    """The toy run over TCP (and its telemetry on a TCP port), ``attack(coordinator, telemetry)`` while it
+    steps; it must exit 0 with the clean trace. Returns the log and the coordinator process's RSS and
+    descriptor counts before and after the attack."""
+    import resource
+
+    from coteach.runtime.sockets import free_tcp_port
+
+    telemetry = f"tcp://127.0.0.1:{free_tcp_port()}"
+
+    def limited():  # a descriptor limit for the launcher (issue 29: 1,024)
+        if limit_fds:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (limit_fds, limit_fds))
+
+    proc = subprocess.Popen([*COTEACH, "launch", "--config", TOY, "--run-dir", str(tmp_path / "run"), *TCP_RUN,
+                             *FAST, "--set", "toy.step_sleep_s=0.15", "--set", f"runtime.telemetry_bind={telemetry}",
+                             *extra], stdout=open(tmp_path / "launch.log", "w"), stderr=subprocess.STDOUT,
+                            cwd=ROOT, preexec_fn=limited)
+    try:
+        deadline = time.monotonic() + 90
+        while "step 3/" not in (tmp_path / "launch.log").read_text():
+            assert time.monotonic() < deadline and proc.poll() is None, (tmp_path / "launch.log").read_text()
+            time.sleep(0.05)
+        endpoint = __import__("re").search(ENDPOINT, (tmp_path / "launch.log").read_text()).group(1)
+        sizes = {"rss_before": _rss_mib(proc.pid), "fds_before": _descriptors(proc.pid)}
+        attack(endpoint, telemetry)
+        sizes.update(rss_after=_rss_mib(proc.pid), fds_after=_descriptors(proc.pid))
+        rc = proc.wait(timeout=240)
+        log = (tmp_path / "launch.log").read_text()
+        assert rc == 0, log[-4000:]
+        assert f"done after {STEPS} steps" in log and "Traceback" not in log
+        assert trace(tmp_path / "run") == clean_trace
+        return log, sizes
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        assert_none_left(str(tmp_path))
+
+
+@pytest.mark.slow
+def test_a_subscription_flood_on_telemetry_grows_nothing(tmp_path, clean_trace):
+    """Issue 29's first attack: 100,000 random 200-byte topics (19 MiB) to the telemetry port (a plain PUB
+    kept each one: +940 MiB). The guard lets 16 subscriptions to the telemetry topic through, no other."""
+    from tests.runtime.strangers import subscription_flood
+
+    sent = []
+
+    def attack(coordinator, telemetry):
+        for _ in range(2):
+            try:
+                sent.append(subscription_flood(telemetry, 100_000, 200))
+            except OSError:  # cut by the guard: what it should do
+                sent.append(-1)
+
+    log, sizes = _guarded_attack(tmp_path, clean_trace, attack)
+    assert sizes["rss_after"] - sizes["rss_before"] < 100, sizes
+
+
+@pytest.mark.slow
+def test_an_unfinished_message_is_cut_on_the_coordinator_and_the_telemetry_port(tmp_path, clean_trace):
+    """Issue 29's second attack: frames with MORE and never a last one, each under MAXMSGSIZE (64 KiB),
+    248 MiB on each of two connections to the coordinator (libzmq held it all: +1,025 MiB) and one to the
+    telemetry port. Each connection ends at the run's largest message; memory stays where it was."""
+    from tests.runtime.strangers import unfinished_message
+
+    sent = []
+
+    def attack(coordinator, telemetry):
+        for endpoint, kind in ((coordinator, b"DEALER"), (coordinator, b"DEALER"), (telemetry, b"SUB")):
+            sock, count = unfinished_message(endpoint, kind, 248 * 1024 * 1024, 60_000)
+            sent.append(count)
+            sock.close()
+
+    log, sizes = _guarded_attack(tmp_path, clean_trace, attack)
+    assert all(n < 8 * 1024 * 1024 for n in sent), sent  # cut long before 248 MiB
+    assert sizes["rss_after"] - sizes["rss_before"] < 100, sizes
+    assert "wire_message_size" in log  # the coordinator's summary counts the cut connections
+
+
+@pytest.mark.slow
+def test_idle_connections_neither_exhaust_descriptors_nor_fail_a_checkpoint(tmp_path, clean_trace):
+    """Issue 29's third attack: 1,100 connections that never finish the handshake, the coordinator at a
+    1,024-descriptor limit (they made the next checkpoint fail with EMFILE). At most 2 x peers + 32 are
+    held, none for longer than the handshake timeout; the run and its checkpoints go on."""
+    import resource
+    import socket
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, 4096), hard))
+    held = []
+
+    def attack(coordinator, telemetry):
+        host, port = coordinator[len("tcp://"):].rsplit(":", 1)
+        for _ in range(1100):
+            try:
+                held.append(socket.create_connection((host, int(port)), timeout=5))
+            except OSError:
+                break
+
+    try:
+        log, sizes = _guarded_attack(tmp_path, clean_trace, attack, "--set", "runtime.checkpoint_every=5",
+                                     limit_fds=1024)
+    finally:
+        for sock in held:
+            sock.close()
+        resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+    assert len(held) == 1100  # accepted by the kernel's backlog or the guard, then closed
+    from coteach.runtime.sockets import STRANGER_CONNECTIONS
+
+    held_at_most = 2 * 2 + STRANGER_CONNECTIONS  # two peers' two connections, and the strangers' share
+    assert sizes["fds_after"] - sizes["fds_before"] <= 3 * held_at_most, sizes  # TCP, and both ends of its ipc leg
+    assert "wire_connections_refused" in log
+
+
+def _rss_while(proc: subprocess.Popen, seconds: float) -> tuple[float, float]:
+    """The RSS of ``proc`` after its start-up (it has imported everything) and its largest over ``seconds``."""
+    time.sleep(2.0)
+    first = peak = _rss_mib(proc.pid)
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline and proc.poll() is None:
+        peak = max(peak, _rss_mib(proc.pid))
+        time.sleep(0.1)
+    return first, peak
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("who", ["monitor", "worker"])
+def test_an_unfinished_message_from_the_other_side_is_cut_too(tmp_path, who):
+    """The same attack from a hostile publisher against `coteach monitor`, and from an impostor coordinator
+    against `coteach worker`: each reads the remote side through a wire guard, so a connection ends at
+    the largest message it can be sent (a telemetry message; before WELCOME, a WELCOME) and the process
+    stays its size; it reconnects, is cut again, and exits as when nobody answers, in one line."""
+    from tests.runtime.strangers import HostileServer
+
+    server = HostileServer(b"PUB" if who == "monitor" else b"ROUTER")
+    server.start()
+    cmd = ([*COTEACH, "monitor", "--connect", server.endpoint, "--no-live", "--timeout", "8"] if who == "monitor" else
+           [*COTEACH, "worker", "--connect", server.endpoint, "--task", "toy", "--run-dir", str(tmp_path / "w"),
+            "--join-timeout", "8", "--heartbeat-timeout", "8"])
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    try:
+        first, peak = _rss_while(proc, 5.0)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        server.close()
+    assert server.sent and max(server.sent) < 8 * 1024 * 1024, server.sent  # every connection cut early
+    assert peak - first < 100, (first, peak)
+    assert proc.returncode == (1 if who == "monitor" else 3), out[-3000:]
+    assert "Traceback" not in out
+
+
 # --------------------------------------------------------------------------------------------------
 # A member is a fault of its own, not poison
 
