@@ -18,9 +18,10 @@ from ``runtime.keys_dir`` on every host: the coordinator reads ``coordinator.key
 
 A gang joins only its own coordinator. Anyone who reaches torchrun's store can write the port key, so
 the store only says *when* to look: RANK 0 writes its port into the private run folder
-(``RUN/gang/coordinator.json``, a 0700 folder), and without ``runtime.keys_dir`` it also makes a fresh
-set of CURVE keys for every gang there (``RUN/gang/keys``): the peers connect to the port the run folder
-names, with the coordinator's public key, so a process at another port, or at this one once the
+(``RUN/gang/coordinator.json``, a 0700 folder that must be this user's and no link), and without
+``runtime.keys_dir`` it also makes a fresh set of CURVE keys for every gang there
+(``RUN/gang/keys-<gang>``): the peers connect to the port the run folder names, with the coordinator's
+public key, so a process at another port, or at this one once the
 coordinator is gone, never completes a handshake and never reads a HELLO. A store value that names
 another port for this gang is reported by name (the port and, on this host, the process holding it),
 and the gang trains on. ``--insecure`` leaves the keys out (plaintext, the port still from the run
@@ -47,6 +48,7 @@ import argparse
 import json
 import os
 import socket
+import stat
 import sys
 import time
 from dataclasses import dataclass
@@ -72,8 +74,6 @@ PORT_KEY = "coteach/coordinator_port"
 GANGS_KEY = "coteach/gangs"
 #: RANK 0's own word on where this gang's coordinator listens (and its keys): in the private run folder.
 GANG_FILE = Path("gang") / "coordinator.json"
-#: The fresh CURVE keys of the current gang, when the config names none (runtime.keys_dir).
-GANG_KEYS = Path("gang") / "keys"
 #: How long a stopped peer on the coordinator's node waits for torchrun to end it
 #: (leave_the_end_to_torchrun): torchrun polls its processes every --monitor-interval (0.1 s by default).
 END_GRACE_S = 30.0
@@ -232,7 +232,7 @@ def coordinator_rank(args: argparse.Namespace, env: GangEnv, cfg: Config) -> int
     if rt.max_restarts:
         print(f"coteach: runtime.max_restarts={rt.max_restarts} is not used under torchrun: a fault ends the gang "
               f"and torchrun --max-restarts ({env.max_restarts}) restarts it", flush=True)
-    keys = gang_keys(run_dir, rt.peers) if not rt.curve and not args.insecure else None
+    keys = gang_keys(run_dir, gang, rt.peers) if not rt.curve and not args.insecure else None
     # placement only: the config hash stays
     run_cfg = cfg.replace_run(max_restarts=0, **({"curve": True, "keys_dir": str(keys)} if keys else {}))
 
@@ -313,27 +313,46 @@ def leave_the_end_to_torchrun(grace_s: float) -> None:
     time.sleep(grace_s)
 
 
-def gang_keys(run_dir: Path, peers: int) -> Path:
-    """Fresh CURVE keys for this gang (coordinator and ``peers`` peers) in the run folder's 0700 ``gang``."""
+def _private(path: Path, directory: bool) -> bool:
+    """Whether ``path`` is this user's own, no link, and (a folder) closed to everyone else."""
+    try:
+        st = os.lstat(path)
+    except OSError:
+        return False
+    kind = stat.S_ISDIR(st.st_mode) if directory else stat.S_ISREG(st.st_mode)
+    return kind and st.st_uid == os.getuid() and (not directory or st.st_mode & 0o077 == 0)
+
+
+def gang_folder(run_dir: Path) -> Path:
+    """``RUN/gang``: made 0700 if missing; refused if it is a link, another user's, or open to others."""
+    folder = run_dir / GANG_FILE.parent
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    if not _private(folder, directory=True):
+        raise UsageError(f"{folder}: must be a folder of this user's that no one else can enter (mode 0700, "
+                         f"not a link): the gang's coordinator record and keys live there")
+    return folder
+
+
+def gang_keys(run_dir: Path, gang: int, peers: int) -> Path:
+    """Fresh CURVE keys for gang ``gang`` (coordinator and ``peers`` peers) in ``RUN/gang/keys-<gang>``: a
+    folder of its own, so that no peer reads a half-written key of the next gang."""
     from coteach.runtime.security import generate_keys
 
-    folder = run_dir / GANG_KEYS.parent
-    folder.mkdir(mode=0o700, exist_ok=True)
-    os.chmod(folder, 0o700)
-    return generate_keys(run_dir / GANG_KEYS, peers, force=True)
+    return generate_keys(gang_folder(run_dir) / f"keys-{gang}", peers, force=True)
 
 
 def write_gang_file(run_dir: Path, gang: int, port: int, keys: Path | None) -> None:
     """RANK 0's record of where gang ``gang``'s coordinator listens (and its keys), for the peers."""
-    folder = run_dir / GANG_FILE.parent
-    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
-    os.chmod(folder, 0o700)
+    folder = gang_folder(run_dir)
     record = {"gang": gang, "port": port, "keys": str(keys.relative_to(run_dir)) if keys else None}
-    atomic_write(run_dir / GANG_FILE, (json.dumps(record) + "\n").encode())
+    atomic_write(folder / GANG_FILE.name, (json.dumps(record) + "\n").encode())
 
 
 def read_gang_file(run_dir: Path) -> dict | None:
-    """The coordinator's record (:func:`write_gang_file`), or None while there is none or it is malformed."""
+    """The coordinator's record (:func:`write_gang_file`), or None while there is none, it is malformed, or
+    its folder or file is not this user's private one (then nobody but RANK 0 could have written it)."""
+    if not (_private(run_dir / GANG_FILE.parent, directory=True) and _private(run_dir / GANG_FILE, directory=False)):
+        return None
     try:
         raw = json.loads((run_dir / GANG_FILE).read_text(encoding="utf-8"))
         gang, port, keys = raw["gang"], raw["port"], raw["keys"]
@@ -405,7 +424,7 @@ def coordinator_port(store, run_dir: Path, host: str, timeout_s: float) -> tuple
             else:
                 redirect = ""
                 if published is not None and published[0] == gang and published[1] != port:
-                    holder = holder_of_port(published[1])
+                    holder = holder_of_port(published[1]) if host in ("127.0.0.1", "localhost", "::1") else ""
                     redirect = (f"torchrun's store names port {published[1]} for this gang's coordinator"
                                 f"{f', held by {holder}' if holder else ''}, but RANK 0 wrote port {port} into "
                                 f"{run_dir / GANG_FILE}: another process wrote the store's {PORT_KEY} (a redirect "

@@ -37,16 +37,16 @@ def committed_steps(run_dir: str | os.PathLike) -> list[int]:
     return sorted(steps)
 
 
-def _mean(tensors: list[Any], where: str) -> Any:
-    """The mean of one entry's tensors (float64, cast back); a non-floating tensor is the last one's."""
+def _check(tensor: Any, like: Any, where: str) -> None:
     import torch
 
-    last = tensors[-1]
-    if any(not isinstance(t, torch.Tensor) or t.shape != last.shape for t in tensors):
+    if not isinstance(tensor, torch.Tensor) or tensor.shape != like.shape:
         raise CheckpointError(f"the checkpoints do not hold the same networks ({where} differs between them)")
-    if not last.is_floating_point():
-        return last.clone()
-    return (sum(t.double() for t in tensors) / len(tensors)).to(last.dtype)
+
+
+def _mean_of(total: Any, last: Any, count: int) -> Any:
+    """A float64 sum's mean, cast back to the tensor's dtype; a non-floating tensor is the last one's."""
+    return (total / count).to(last.dtype) if last.is_floating_point() else last.clone()
 
 
 def _is_weights(value: Any) -> bool:
@@ -57,20 +57,45 @@ def _is_weights(value: Any) -> bool:
         isinstance(v, torch.Tensor) for v in value.values()))
 
 
-def average_states(states: list[Mapping[str, Any]]) -> dict[str, Any]:
-    """The mean of one network's peer states: each weights entry averaged tensor by tensor (module
-    docstring); the other entries are left out."""
+class _Loaded:
+    """A peer's state, read from its checkpoint when asked for and not kept (one at a time in memory)."""
+
+    def __init__(self, manifest: Manifest, run_dir: Path, rank: int):
+        self.manifest, self.run_dir, self.rank = manifest, run_dir, rank
+
+    def load(self) -> Mapping[str, Any]:
+        return self.manifest.load_peer(self.run_dir, self.rank)
+
+
+def average_states(states: list[Mapping[str, Any] | _Loaded]) -> dict[str, Any]:
+    """The mean of one network's peer states (mappings, or checkpoints read one at a time): each weights
+    entry averaged tensor by tensor in float64 (module docstring); the other entries are left out."""
     if not states:
         raise CheckpointError("nothing to average: no checkpoint in the range")
+    last = states[-1].load() if isinstance(states[-1], _Loaded) else states[-1]
+    sums: dict[tuple[str, str | None], Any] = {}
+    for state in states:
+        state = state.load() if isinstance(state, _Loaded) else state
+        for key, value in last.items():
+            if not _is_weights(value):
+                continue
+            other = state.get(key)
+            names = [None] if not isinstance(value, Mapping) else list(value)
+            for name in names:
+                got = other if name is None else (other.get(name) if isinstance(other, Mapping) else None)
+                ref = value if name is None else value[name]
+                where = key if name is None else f"{key}.{name}"
+                _check(got, ref, where)
+                if ref.is_floating_point():
+                    sums[(key, name)] = got.double() if (key, name) not in sums else sums[(key, name)] + got.double()
     out: dict[str, Any] = {}
-    for key, value in states[-1].items():
+    for key, value in last.items():
         if not _is_weights(value):
             continue
         if not isinstance(value, Mapping):
-            out[key] = _mean([s.get(key) for s in states], key)
-            continue
-        entries = [s.get(key) if isinstance(s.get(key), Mapping) else {} for s in states]
-        out[key] = {name: _mean([e.get(name) for e in entries], f"{key}.{name}") for name in value}
+            out[key] = _mean_of(sums.get((key, None)), value, len(states))
+        else:
+            out[key] = {name: _mean_of(sums.get((key, name)), t, len(states)) for name, t in value.items()}
     if not out:
         raise CheckpointError("the checkpoints hold no weights to average (no tensor or state dict in a "
                               "peer's state)")
@@ -86,7 +111,7 @@ def average_run(run_dir: str | os.PathLike, out: str | os.PathLike, from_step: i
     last = to_step if to_step is not None else max(committed_steps(run_dir), default=-1)
     steps = [s for s in committed_steps(run_dir) if from_step <= s <= last]
     if not steps:
-        raise CheckpointError(f"{run_dir}: no checkpoint between steps {from_step} and {last} "
+        raise CheckpointError(f"{run_dir}: no checkpoint from step {from_step} to {last} "
                               f"(its checkpoints: {committed_steps(run_dir)[:8] or 'none'})")
     if out.exists() and any(out.iterdir()):
         raise CheckpointError(f"{out}: exists and is not empty; name a new folder for the averaged run")
@@ -101,7 +126,7 @@ def average_run(run_dir: str | os.PathLike, out: str | os.PathLike, from_step: i
         shutil.copyfile(run_dir / name, out / name)
     files = []
     for rank in ranks:
-        mean = average_states([m.load_peer(run_dir, rank) for m in manifests])
+        mean = average_states([_Loaded(m, run_dir, rank) for m in manifests])
         file = f"peer{rank}.pt"
         files.append(PeerFile(rank, file, save_state(step_dir(out, steps[-1]) / file, mean)))
     last_manifest = manifests[-1]

@@ -159,8 +159,12 @@ class Coordinator:
         self.pub = None
         if telemetry_bind:
             self.pub = telemetry_pub(self.ctx, sndhwm=100, linger_ms=0)
-            _, guard = bind_guarded(self.pub, telemetry_bind, telemetry_guard_limits(), rt.heartbeat_timeout_s,
-                                    "telemetry")
+            try:
+                _, guard = bind_guarded(self.pub, telemetry_bind, telemetry_guard_limits(), rt.heartbeat_timeout_s,
+                                        "telemetry")
+            except zmq.ZMQError:
+                self.close()  # the coordinator's port and its guard too
+                raise
             self.guards.append(guard)
         self.source = StepSource(task, run.seed, run.batch_size, run.schedule.epoch_size)
         self.slots: dict[int, Slot] = {}
@@ -272,7 +276,7 @@ class Coordinator:
             self.ctx.term()
         for guard in self.guards:
             if guard is not None:
-                guard.close()
+                guard.close(drain_s=0.5)  # the last STOPs pass the guard too
 
     # -- membership -------------------------------------------------------------------------------
     def _forget_peers(self) -> None:
@@ -474,8 +478,8 @@ class Coordinator:
         if msg.kind == protocol.ERROR:
             raise PeerFault(slot.rank, step, f"raised {protocol.printable(msg.fields['message'], 500)}")
         if msg.kind == protocol.LEAVE:  # preempted or Ctrl-C'd: the run stops as on the coordinator's own signal
-            if self.leaving_signal is None:
-                self.leaving_signal = msg.fields["signal"]
+            if self.leaving_signal is None:  # a member picks no other exit status than a stop's (130, 143)
+                self.leaving_signal = msg.fields["signal"] if msg.fields["signal"] in (2, 15) else 15
                 self.observer.on_event(RunEvent.of(EventKind.PEER_LEAVING, peer=slot.rank, step=max(step, 0),
                                                    signal=signal_name(msg.fields["signal"])))
             self.request_stop()

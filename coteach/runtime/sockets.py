@@ -46,7 +46,7 @@ from pathlib import Path
 import zmq
 
 from coteach.runtime import protocol
-from coteach.runtime.wire_guard import GuardLimits, WireGuard, tcp_address
+from coteach.runtime.wire_guard import CURVE_MESSAGE_OVERHEAD, GuardLimits, WireGuard, tcp_address
 
 #: The largest frame a peer accepts: one array, WELCOME's config or a header (MAXMSGSIZE is per frame).
 PEER_MAX_FRAME = max(protocol.MAX_ARRAY_BYTES, protocol.MAX_CONFIG_BYTES, protocol.MAX_HEADER_BYTES)
@@ -108,7 +108,9 @@ def coordinator_socket(ctx: zmq.Context, endpoint: str, peers: int, timeout_s: f
     sock.setsockopt(zmq.HANDSHAKE_IVL, int(HANDSHAKE_TIMEOUT_S * 1000))  # an unfinished handshake ends
     sock.setsockopt(zmq.SNDHWM, max(16, 8 * peers))
     sock.setsockopt(zmq.RCVHWM, max(16, 8 * peers))
-    sock.setsockopt(zmq.MAXMSGSIZE, max(int(max_frame), protocol.MAX_HEADER_BYTES))
+    # libzmq checks a frame's size as it arrives: under CURVE, its encrypted box (33 bytes more)
+    curve_box = CURVE_MESSAGE_OVERHEAD if curve is not None else 0
+    sock.setsockopt(zmq.MAXMSGSIZE, max(int(max_frame), protocol.MAX_HEADER_BYTES) + curve_box)
     sock.setsockopt(zmq.SNDTIMEO, max(1, int(timeout_s * 1000)))
     _keepalive(sock, timeout_s)
     _retransmit_limit(sock, timeout_s)
@@ -161,7 +163,7 @@ def peer_socket(ctx: zmq.Context, endpoint: str, routing_id: bytes, timeout_s: f
     sock.setsockopt(zmq.LINGER, 0)
     sock.setsockopt(zmq.HANDSHAKE_IVL, int(HANDSHAKE_TIMEOUT_S * 1000))  # an unfinished handshake ends
     sock.setsockopt(zmq.IMMEDIATE, 1)
-    sock.setsockopt(zmq.MAXMSGSIZE, max_frame)
+    sock.setsockopt(zmq.MAXMSGSIZE, max_frame + (CURVE_MESSAGE_OVERHEAD if curve is not None else 0))
     sock.setsockopt(zmq.RECONNECT_IVL, 100)
     sock.setsockopt(zmq.RECONNECT_IVL_MAX, 2000)
     _keepalive(sock, timeout_s)

@@ -11,8 +11,8 @@ libzmq sees the bytes, at the first thing a runtime socket never sends or needs:
 
 - a greeting that is not ZMTP 3 with the NULL or CURVE mechanism;
 - a frame over ``max_frame_bytes``, a message of more than ``max_frames`` frames or ``max_message_bytes``
-  bytes (plaintext: the MORE flags are visible; under CURVE each frame is an encrypted MESSAGE command,
-  so only the frame bound applies, and only key holders get that far);
+  bytes (plaintext: the MORE flags are visible; under CURVE each frame travels in an encrypted MESSAGE box
+  with its flags inside, so only the frame bound applies, and only key holders get that far);
 - a ZMTP PING or PONG (no runtime socket sends heartbeats: libzmq 4.3.5 aborts on one behind a full
   queue, coteach/runtime/sockets.py), or a command that is not part of a handshake;
 - with ``subscribe_topic`` (telemetry): anything but a subscription to a prefix of that topic, or more
@@ -43,12 +43,12 @@ from pathlib import Path
 
 #: Mechanisms a runtime socket speaks (the greeting's mechanism field, NUL-padded to 20 bytes).
 MECHANISMS = (b"NULL", b"CURVE")
-#: Commands a remote may send, by mechanism phase: NULL's READY and ERROR, CURVE's handshake and its
-#: MESSAGE (a data frame under CURVE), ZMTP 3.1's SUBSCRIBE and CANCEL (from a SUB). Never PING/PONG.
-COMMANDS = frozenset({b"READY", b"ERROR", b"HELLO", b"WELCOME", b"INITIATE", b"MESSAGE", b"SUBSCRIBE", b"CANCEL"})
+#: Commands a remote may send: NULL's READY and ERROR, CURVE's handshake, ZMTP 3.1's SUBSCRIBE and CANCEL
+#: (from a SUB). Never PING/PONG. (Under CURVE a message frame is a data frame holding a MESSAGE box.)
+COMMANDS = frozenset({b"READY", b"ERROR", b"HELLO", b"WELCOME", b"INITIATE", b"SUBSCRIBE", b"CANCEL"})
 #: The largest handshake command (READY's or INITIATE's metadata: a socket type and an identity).
 MAX_COMMAND_BYTES = 4096
-#: What a CURVE MESSAGE adds to the frame it carries (name, nonce, MAC, flags).
+#: What CURVE adds to the frame it carries (the MESSAGE box: name, nonce, MAC, flags).
 CURVE_MESSAGE_OVERHEAD = 8 + 8 + 16 + 1
 GREETING_BYTES = 64
 _CHUNK = 256 * 1024
@@ -153,22 +153,20 @@ class ZmtpReader:
 
     def _frame(self, size: int) -> None:
         lim = self.limits
-        if self._flags & 0x04:  # a command
-            bound = lim.max_frame_bytes + CURVE_MESSAGE_OVERHEAD if self.handshaken else MAX_COMMAND_BYTES
-            if size > max(bound, MAX_COMMAND_BYTES) or size < 1:
+        if self._flags & 0x04:  # a command: a handshake's, a subscription (all small), never data
+            if size > MAX_COMMAND_BYTES or size < 1:
                 raise GuardViolation("command_size", f"a command of {size} bytes")
-            if size > MAX_COMMAND_BYTES:  # a CURVE MESSAGE (a data frame, encrypted): passed unread
-                self._skip = size
-                self._expect("flags", 1)
-                return
             self._expect("body", size)
             return
         if not self.handshaken:
             raise GuardViolation("order", "a message before the handshake")
-        if size > lim.max_frame_bytes:
+        # under CURVE each frame travels as a data frame holding its encrypted box (MESSAGE, nonce, MAC,
+        # flags): the MORE flags are inside, so each frame counts as a message of its own
+        extra = CURVE_MESSAGE_OVERHEAD if self.mechanism == b"CURVE" else 0
+        if size > lim.max_frame_bytes + extra:
             raise GuardViolation("frame_size", f"a frame of {size} bytes")
         self._frames += 1
-        self._bytes += size
+        self._bytes += size - extra
         if self._frames > lim.max_frames or self._bytes > lim.max_message_bytes:
             raise GuardViolation("message_size", f"a message of {self._frames} frames or more, "
                                                  f"{self._bytes} bytes or more")
@@ -177,7 +175,7 @@ class ZmtpReader:
                 raise GuardViolation("subscription", "not a subscription to the telemetry topic")
             self._expect("body", size)
             return
-        if not self._flags & 0x01:  # the message's last frame
+        if not self._flags & 0x01 or extra:  # the message's last frame (under CURVE: every frame)
             self._frames = self._bytes = 0
             if lim.then is not None:
                 self.limits = lim.then
@@ -200,8 +198,6 @@ class ZmtpReader:
             self.handshaken = True
             if self.mechanism == b"CURVE" and self.limits.then is not None:
                 self.limits = self.limits.then  # encrypted: the first message cannot be told from the others
-        elif name == b"MESSAGE" and not self.handshaken:
-            raise GuardViolation("order", "a MESSAGE before the handshake")
 
     def _subscription(self, kind: int, topic: bytes) -> None:
         topic_allowed = self.limits.subscribe_topic
@@ -268,14 +264,18 @@ class WireGuard(threading.Thread):
         self._wake_r.setblocking(False)
         self._paused_until = 0.0
         self._moved = 0.0  # when a byte last moved
-        if isinstance(listen, str):
-            self.listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        family = socket.AF_UNIX if isinstance(listen, str) else (
+            socket.AF_INET6 if ":" in listen[0] else socket.AF_INET)
+        self.listener = socket.socket(family, socket.SOCK_STREAM)
+        try:
+            if family != socket.AF_UNIX:
+                self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             self.listener.bind(listen)
-        else:
-            family = socket.AF_INET6 if ":" in listen[0] else socket.AF_INET
-            self.listener = socket.socket(family, socket.SOCK_STREAM)
-            self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            self.listener.bind(listen)
+        except (OSError, OverflowError) as exc:
+            for sock in (self.listener, self._wake_r, self._wake_w):
+                sock.close()
+            self._sel.close()
+            raise OSError(getattr(exc, "errno", None) or errno.EINVAL, getattr(exc, "strerror", None) or str(exc)) from None
         self.listener.listen(128)
         self.listener.setblocking(False)
         self.address = self.listener.getsockname()
@@ -319,14 +319,20 @@ class WireGuard(threading.Thread):
         try:
             while not self._stopping.is_set():
                 for key, events in self._sel.select(timeout=0.25):
-                    if key.data == "listen":
-                        self._accept()
-                    elif key.data == "wake":
-                        self._wake_r.recv(64)
-                    else:
-                        link, side = key.data
-                        if link.open:
-                            self._service(link, side, events)
+                    try:
+                        if key.data == "listen":
+                            self._accept()
+                        elif key.data == "wake":
+                            self._wake_r.recv(64)
+                        else:
+                            link, side = key.data
+                            if link.open:
+                                self._service(link, side, events)
+                    except Exception:  # noqa: BLE001 - one connection's surprise must not end the relaying
+                        self.counts["guard_error"] += 1
+                        if key.data not in ("listen", "wake"):
+                            self._drop(key.data[0], None)
+                self._resume_accepting()
                 self._expire()
         finally:
             for link in list(self.links):
@@ -334,18 +340,18 @@ class WireGuard(threading.Thread):
 
     # -- connections --------------------------------------------------------------------------------
     def _accept(self) -> None:
-        if time.monotonic() < self._paused_until:
-            return
         try:
             sock, _ = self.listener.accept()
-        except BlockingIOError:
+        except (BlockingIOError, InterruptedError):
             return
         except OSError as exc:
             if exc.errno in (errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM):
                 self.counts["descriptors_exhausted"] += 1
-                self._paused_until = time.monotonic() + 0.1  # the backlog waits; nothing fails
+                self._sel.unregister(self.listener)  # the backlog waits; nothing fails, nothing spins
+                self._paused_until = time.monotonic() + 0.1
                 return
-            raise
+            self.counts["accept_failed"] += 1  # ECONNABORTED and the like: that connection only
+            return
         if len(self.links) >= self.limits.max_connections:
             self.counts["connections_refused"] += 1
             sock.close()
@@ -357,14 +363,25 @@ class WireGuard(threading.Thread):
             sock.close()
             return
         remote, local = (sock, other) if self.remote_side == "accepted" else (other, sock)
-        for s in (remote, local):
-            s.setblocking(False)
-        if remote.family in (socket.AF_INET, socket.AF_INET6):
-            _tcp_options(remote, self.tcp_timeout_s)
+        try:
+            for s in (remote, local):
+                s.setblocking(False)
+            if remote.family in (socket.AF_INET, socket.AF_INET6):
+                _tcp_options(remote, self.tcp_timeout_s)
+        except OSError:
+            self.counts["accept_failed"] += 1
+            remote.close()
+            local.close()
+            return
         link = _Link(remote, local, ZmtpReader(self.limits), time.monotonic())
         self.links.add(link)
         self._watch(link)
         self.counts["connections"] += 1
+
+    def _resume_accepting(self) -> None:
+        if self._paused_until and time.monotonic() >= self._paused_until:
+            self._paused_until = 0.0
+            self._sel.register(self.listener, selectors.EVENT_READ, "listen")
 
     def _dial(self) -> socket.socket:
         if isinstance(self.target, str):
@@ -375,9 +392,9 @@ class WireGuard(threading.Thread):
         sock.settimeout(min(2.0, self.tcp_timeout_s))  # the guard's thread waits for it: briefly
         try:
             sock.connect(self.target)
-        except OSError:
+        except (OSError, OverflowError) as exc:
             sock.close()
-            raise
+            raise OSError(str(exc)) from None
         return sock
 
     def _drop(self, link: _Link, code: str | None) -> None:
@@ -412,25 +429,35 @@ class WireGuard(threading.Thread):
                 room = self.limits.buffer_bytes - link.pending[other]
                 if room > 0:
                     data = link.sock(side).recv(min(_CHUNK, room))
-                    if not data:
-                        self._drop(link, None)
-                        return
-                    self._moved = time.monotonic()
-                    if side == "remote":
-                        try:
-                            link.reader.feed(data)  # before a byte of it reaches libzmq
-                        except GuardViolation as exc:  # what came before the offending frame still goes
-                            data = data[:exc.offset]
-                            link.closing = exc.code
-                    link.outbox[other].append(data)
-                    link.pending[other] += len(data)
-                    self._flush(link, other)
+                    if not data:  # that side hung up: what it sent before still reaches the other side
+                        link.closing = link.closing or "eof"
+                        link.outbox[side].clear()  # what was still on its way to it never arrives
+                        link.pending[side] = 0
+                        self._flush(link, other)
+                    else:
+                        self._moved = time.monotonic()
+                        self._relay(link, side, data)
         except (BlockingIOError, InterruptedError):
             pass
         except OSError:
             self._drop(link, None)
+        if link.open and link.closing and not link.pending["local"] and not link.pending["remote"]:
+            self._drop(link, None if link.closing == "eof" else link.closing)
         if link.open:
             self._watch(link)
+
+    def _relay(self, link: _Link, side: str, data: bytes) -> None:
+        """Bytes read from ``side`` (the remote's read as ZMTP first), queued and sent to the other side."""
+        other = _OTHER[side]
+        if side == "remote" and not link.closing:
+            try:
+                link.reader.feed(data)  # before a byte of it reaches libzmq
+            except GuardViolation as exc:  # what came before the offending frame still goes, then the cut
+                data = data[:exc.offset]
+                link.closing = exc.code
+        link.outbox[other].append(data)
+        link.pending[other] += len(data)
+        self._flush(link, other)
 
     def _flush(self, link: _Link, side: str) -> None:
         """Send ``side`` what it has yet to receive, as far as it takes it now."""
@@ -446,8 +473,6 @@ class WireGuard(threading.Thread):
                 queue[0] = chunk[sent:]
                 return
             queue.popleft()
-        if link.closing and not link.pending["local"]:  # delivered what preceded the offence: now cut
-            self._drop(link, link.closing)
 
     def _watch(self, link: _Link) -> None:
         """Read a side only while the other has room; wait until it is writable while it has bytes pending."""

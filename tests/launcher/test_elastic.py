@@ -152,6 +152,17 @@ def test_a_store_value_naming_another_port_is_reported_with_its_holder_and_not_f
     for bad in ('{"gang": 0, "port": 99999, "keys": null}', '{"gang": 0, "port": 5, "keys": "../x"}', "nonsense"):
         (tmp_path / "gang" / "coordinator.json").write_text(bad)
         assert read_gang_file(tmp_path) is None
+    write_gang_file(tmp_path, 0, 5, None)
+    assert read_gang_file(tmp_path) is not None
+    os.chmod(tmp_path / "gang", 0o755)  # a folder others may enter: anyone could have written the record
+    assert read_gang_file(tmp_path) is None
+    with pytest.raises(UsageError, match="no one else can enter"):
+        write_gang_file(tmp_path, 0, 5, None)
+    other = tmp_path / "elsewhere"
+    other.mkdir(mode=0o700)
+    os.symlink(tmp_path / "gang", other / "gang")  # a link where the folder should be
+    with pytest.raises(UsageError, match="not a link"):
+        write_gang_file(other, 0, 5, None)
 
 
 def _cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:

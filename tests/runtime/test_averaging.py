@@ -49,7 +49,7 @@ def test_an_averaged_run_is_a_start_for_init_from(tmp_path):
 
 def test_an_empty_range_or_a_used_folder_is_one_clear_error(tmp_path):
     _trained(tmp_path / "a")
-    with pytest.raises(CheckpointError, match="no checkpoint between steps 40 and 30"):
+    with pytest.raises(CheckpointError, match="no checkpoint from step 40 to 30"):
         average_run(tmp_path / "a", tmp_path / "avg", from_step=40)
     (tmp_path / "used").mkdir()
     (tmp_path / "used" / "x").write_text("keep")

@@ -82,10 +82,11 @@ def test_curve_passes_through(guarded):
         client.setsockopt(zmq.CURVE_PUBLICKEY, client_public)
         client.setsockopt(zmq.CURVE_SECRETKEY, client_secret)
         client.connect(f"tcp://127.0.0.1:{curve_guard.address[1]}")
-        client.send_multipart([b"a", bytes(50_000)])
+        largest = bytes(LIMITS.max_frame_bytes)  # a frame at the bound: its encrypted box is 33 bytes more
+        client.send_multipart([b"a", largest])
         assert server.poll(10_000)
         rid, *frames = server.recv_multipart()
-        assert frames == [b"a", bytes(50_000)]
+        assert frames == [b"a", largest]
         server.send_multipart([rid, b"back"])
         assert client.poll(10_000) and client.recv_multipart() == [b"back"]
         client.close(0)
@@ -120,6 +121,7 @@ def test_an_unfinished_message_is_cut_before_libzmq_buffers_it(guarded):
 
 @pytest.mark.parametrize("what, code", [
     (PING, "command"),  # a ZMTP heartbeat: no runtime socket sends one (the libzmq abort behind a full queue)
+    (zmtp_frame(b"\x04PING" + bytes(5000), command=True), "command_size"),  # ... nor a big one
     (zmtp_frame(b"\x09SUBSCRIBE" + b"t", command=True), "subscription"),  # a ROUTER takes no subscription
     (bytes([0x02]) + struct.pack(">Q", 2**40), "frame_size"),  # a frame over MAXMSGSIZE
     (bytes([0x05, 1, 0]), "framing"),  # a command with MORE
