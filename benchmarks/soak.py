@@ -87,7 +87,7 @@ def attack(endpoint: str, telemetry: str, seconds: float) -> None:
     ]
     ctx = zmq.Context()
     end = time.monotonic() + seconds
-    sent = 0
+    sent = raw = 0
     while time.monotonic() < end:
         sock = ctx.socket(zmq.DEALER)
         sock.setsockopt(zmq.LINGER, 0)
@@ -104,8 +104,8 @@ def attack(endpoint: str, telemetry: str, seconds: float) -> None:
             except zmq.Again:
                 time.sleep(0.001)
         sock.close(0)
-        sent += raw_rounds(endpoint, telemetry, end)
-        print(json.dumps({"sent": sent}), flush=True)  # killed at the run's end: the last line counts
+        raw += raw_rounds(endpoint, telemetry, end)
+        print(json.dumps({"sent": sent, "raw_bytes": raw}), flush=True)  # killed at the end: the last line counts
     ctx.term()
 
 
@@ -166,11 +166,12 @@ def run(steps: int, run_dir: Path, sleep: float, attack_s: float | None):
     try:
         result = launch_distributed(cfg, task, run_dir, info, steps=steps, resume=False, observer=watch.observer)
     finally:
-        sent = None
+        sent = (None, None)
         if watch.attacker is not None:
             watch.attacker.kill()
             out, _ = watch.attacker.communicate(timeout=30)
-            sent = json.loads(out.strip().splitlines()[-1])["sent"] if out.strip() else None
+            last = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
+            sent = (last.get("sent"), last.get("raw_bytes"))
     grown = None if watch.rss_before is None else round(_rss_mib() - watch.rss_before, 1)
     recs = [{k: v for k, v in r.items() if not k.endswith("_s")} for r in read_metrics(run_dir / "metrics.jsonl")]
     return watch.rate(), recs, result, (sent, grown)
@@ -198,11 +199,13 @@ def main() -> int:
     print(f"{'clean':<10} {steps:>6} {clean_rate:>9.1f}")
     print(f"{'attacked':<10} {result.steps_done:>6} {hit_rate:>9.1f}")
     print(f"ratio {ratio:.2f} (target >= 0.8: {'met' if ratio >= 0.8 else 'missed'}); trace equal: {same}; "
-          f"stranger messages and bytes sent {sent}; coordinator counted {dict(sorted(result.rejected.items()))}; "
+          f"stranger messages sent {sent[0]} (and {sent[1]} bytes of hand-written ZMTP); "
+          f"coordinator counted {dict(sorted(result.rejected.items()))}; "
           f"the coordinator's process grew {grown} MiB; load average {load:.2f}")
     print(json.dumps({"steps": steps, "clean_steps_per_s": round(clean_rate, 2),
                       "attacked_steps_per_s": round(hit_rate, 2), "ratio": round(ratio, 3),
-                      "trace_equal": same, "stranger_sent": sent, "rejected": result.rejected,
+                      "trace_equal": same, "stranger_sent": sent[0], "stranger_raw_bytes": sent[1],
+                      "rejected": result.rejected,
                       "rss_growth_mib": grown, "load_avg": round(load, 2)}))
     return 0 if same else 1
 
